@@ -1,0 +1,80 @@
+"""Fixed-step RK4 plant: inputs held between control updates, actuator limits, eq-28 input noise."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sitl.airframe import Airframe
+from sitl.dynamics import INPUT_NAMES, STATE_NAMES, NonFiniteError, check_finite, xi_dot
+from sitl.uncertainty import NO_NOISE, Uncertainty
+
+DEFAULT_PHYSICS_RATE = 1000.0  # Hz
+
+
+class Plant:
+    """The simulated tailsitter. ``step(u, dt)`` holds ``u`` for ``dt`` seconds of RK4 physics.
+
+    The applied input is ``clip(u + d_upsilon)`` with d_upsilon drawn once per call from the
+    uncertainty model (eq 28) and the clip from the airframe's limits; clipped calls are counted
+    per channel in ``saturated``. Bad input (NaN, infinity, wrong shape) raises before anything
+    changes; a step whose result is not finite raises and leaves the last good state in place.
+    """
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        xi0: np.ndarray,
+        physics_rate: float = DEFAULT_PHYSICS_RATE,
+        uncertainty: Uncertainty = NO_NOISE,
+        rng: np.random.Generator | None = None,
+        t0: float = 0.0,
+    ) -> None:
+        if not (physics_rate > 0 and np.isfinite(physics_rate)):
+            raise ValueError(f"physics rate must be a positive number of Hz, got {physics_rate}")
+        xi0 = np.array(xi0, dtype=float)
+        check_finite(xi0, STATE_NAMES, "initial state")
+        self.airframe = airframe
+        self.dt = 1.0 / physics_rate
+        self.xi = xi0
+        self.t0 = float(t0)
+        self.t = self.t0
+        self.uncertainty = uncertainty
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self._lo = np.array(airframe.input_min)
+        self._hi = np.array(airframe.input_max)
+        self.saturated = np.zeros(4, dtype=np.int64)  # control intervals clipped, per channel
+        self.steps = 0  # physics steps taken
+        self.u_applied = np.zeros(4)
+
+    def substeps(self, dt: float) -> int:
+        n = round(dt / self.dt)
+        if n < 1 or abs(n * self.dt - dt) > 1e-9 * max(1.0, dt):
+            raise ValueError(f"control period {dt} s is not a multiple of the physics step {self.dt} s")
+        return n
+
+    def step(self, u: np.ndarray, dt: float) -> np.ndarray:
+        """Hold ``u`` = (T1, T2, delta1, delta2) for ``dt`` seconds; return the new state."""
+        u = np.asarray(u, dtype=float)
+        check_finite(u, INPUT_NAMES, "input")
+        n = self.substeps(dt)
+        u = u + self.uncertainty.sample_input(self.rng)
+        clipped = np.clip(u, self._lo, self._hi)
+        self.saturated += clipped != u
+        af, h = self.airframe, self.dt
+        xi = self.xi
+        for _ in range(n):
+            k1 = xi_dot(xi, clipped, af)
+            k2 = xi_dot(xi + (0.5 * h) * k1, clipped, af)
+            k3 = xi_dot(xi + (0.5 * h) * k2, clipped, af)
+            k4 = xi_dot(xi + h * k3, clipped, af)
+            xi = xi + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        if not np.all(np.isfinite(xi)):
+            raise NonFiniteError(
+                f"plant state became non-finite at t = {self.t + dt:.6f} s; kept the state of "
+                f"t = {self.t:.6f} s"
+            )
+        self.xi = xi
+        self.steps += n
+        self.t = self.t0 + self.steps * h
+        self.u_applied = clipped
+        return xi

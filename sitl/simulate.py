@@ -1,0 +1,126 @@
+"""In-process closed loop: plant, discrete controller and reference in one process, no I/O."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller.base import Controller, Reference
+from controller.flat import SingularFlatMapError, flat_state
+from sitl.airframe import Airframe
+from sitl.dynamics import GimbalLockError, NonFiniteError
+from sitl.plant import DEFAULT_PHYSICS_RATE, Plant
+from sitl.uncertainty import NO_NOISE, PAPER_EQ28, streams
+
+DEFAULT_CONTROL_RATE = 250.0  # Hz, as PX4's lockstep SITL
+
+CSV_COLUMNS = ("t", "x", "y", "z", "psi", "phi", "theta", "vx", "vy", "vz", "wx", "wy", "wz",
+               "T1", "T2", "d1", "d2")
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles mapped to [-pi, pi)."""
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def tracking_mse(xi: np.ndarray, xi_d: np.ndarray) -> dict[str, float]:
+    """MSE per subspace: the time mean of the squared Euclidean error of p, v, q, omega.
+
+    ``xi`` and ``xi_d`` have one row per control step; angle errors are wrapped to [-pi, pi).
+    """
+    e = xi - xi_d
+    e[:, 3:6] = wrap_angle(e[:, 3:6])
+    sq = e * e
+    return {
+        "p": float(np.mean(sq[:, 0:3].sum(axis=1))),
+        "v": float(np.mean(sq[:, 6:9].sum(axis=1))),
+        "q": float(np.mean(sq[:, 3:6].sum(axis=1))),
+        "omega": float(np.mean(sq[:, 9:12].sum(axis=1))),
+    }
+
+
+@dataclass
+class SimResult:
+    """One flight: per-step time, state, reference state and input, and its summary."""
+
+    t: np.ndarray
+    xi: np.ndarray
+    xi_d: np.ndarray
+    u: np.ndarray
+    saturated: np.ndarray
+    wall_s: float
+    diverged: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return len(self.t)
+
+    def mse(self) -> dict[str, float]:
+        return tracking_mse(self.xi, self.xi_d)
+
+    def max_position_error(self) -> float:
+        return float(np.max(np.linalg.norm(self.xi[:, 0:3] - self.xi_d[:, 0:3], axis=1)))
+
+
+def initial_state(reference: Reference, airframe: Airframe, seed: int | None) -> np.ndarray:
+    """xi(0): Xi[sigma_d(0)], plus the eq (28) bias when ``seed`` is not None."""
+    xi_d0 = flat_state(reference.sigma(0.0), airframe)
+    if seed is None:
+        return xi_d0
+    rng_state, _ = streams(seed)
+    return PAPER_EQ28.sample_initial_state(xi_d0, rng_state)
+
+
+def simulate(
+    reference: Reference,
+    controller: Controller,
+    plant_airframe: Airframe,
+    duration: float,
+    seed: int | None = 0,
+    control_rate: float = DEFAULT_CONTROL_RATE,
+    physics_rate: float = DEFAULT_PHYSICS_RATE,
+    reference_airframe: Airframe | None = None,
+) -> SimResult:
+    """Fly ``reference`` with ``controller`` for ``duration`` s.
+
+    ``seed`` None flies noise-free from the exact initial state; an integer draws the eq (28)
+    initial bias and input perturbation from that seed. The reference state xi_d is computed with
+    ``reference_airframe`` (the controller's model; default: the plant's).
+    """
+    if not duration > 0:
+        raise ValueError(f"duration must be positive, got {duration}")
+    ref_af = reference_airframe or plant_airframe
+    dt = 1.0 / control_rate
+    n = int(round(duration * control_rate))
+    if seed is None:
+        xi0, uncertainty, rng_input = initial_state(reference, ref_af, None), NO_NOISE, None
+    else:
+        xi0 = initial_state(reference, ref_af, seed)
+        _, rng_input = streams(seed)
+        uncertainty = PAPER_EQ28
+    plant = Plant(plant_airframe, xi0, physics_rate, uncertainty, rng_input)
+    plant.substeps(dt)  # validate the rates before flying
+    ts = np.empty(n)
+    xis = np.empty((n, 12))
+    xids = np.empty((n, 12))
+    us = np.empty((n, 4))
+    diverged = None
+    rows = 0
+    start = time.perf_counter()
+    for k in range(n):
+        t = k * dt
+        xi = plant.xi
+        try:
+            u = controller.step(t, xi)
+            xids[k] = flat_state(reference.sigma(t), ref_af)
+            ts[k], xis[k], us[k] = t, xi, u
+            rows = k + 1
+            plant.step(u, dt)
+        except (NonFiniteError, GimbalLockError, SingularFlatMapError) as exc:
+            diverged = f"t = {t:.3f} s: {exc}"
+            break
+    wall = time.perf_counter() - start
+    return SimResult(ts[:rows], xis[:rows], xids[:rows], us[:rows], plant.saturated.copy(), wall, diverged)

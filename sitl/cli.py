@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -14,66 +14,41 @@ import numpy as np
 from controller.registry import CONTROLLER_NAMES, make_controller
 from missions.paths import DEFAULT_PATH, PATH_NAMES, get_path
 from sitl.airframe import AirframeError, load_airframe
+from sitl.cliutil import Parser, UsageError, positive, seed_arg
 from sitl.plant import DEFAULT_PHYSICS_RATE
 from sitl.simulate import CSV_COLUMNS, DEFAULT_CONTROL_RATE, SimResult, simulate
 
-
-class UsageError(Exception):
-    """Bad command-line input: reported on one line, exit code 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, no usage dump
-        raise UsageError(message)
-
-
-def _positive(kind: str):
-    def parse(text: str) -> float:
-        try:
-            val = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{kind} must be a number, got {text!r}") from None
-        if not (math.isfinite(val) and val > 0):
-            raise argparse.ArgumentTypeError(f"{kind} must be a positive number, got {text!r}")
-        return val
-
-    return parse
-
-
-def _seed(text: str) -> int:
-    try:
-        val = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
-    if val < 0:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}")
-    return val
+# Modules that add subcommands through ``register(subparsers)`` (see sitl/cliutil.py).
+SUBCOMMAND_MODULES: tuple[str, ...] = ()
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="tailsitter", description="Tailsitter flying-wing SITL and controllers.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = Parser(prog="tailsitter", description="Tailsitter flying-wing SITL and controllers.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     sim = sub.add_parser("sim", help="fly a reference path in-process (no MAVLink)")
     sim.add_argument("--path", default=DEFAULT_PATH, choices=PATH_NAMES, metavar="NAME",
                      help=f"reference path: {', '.join(PATH_NAMES)} (default {DEFAULT_PATH})")
     sim.add_argument("--controller", default="open-loop", choices=CONTROLLER_NAMES, metavar="NAME",
                      help=f"controller: {', '.join(CONTROLLER_NAMES)} (default open-loop)")
     noise = sim.add_mutually_exclusive_group()
-    noise.add_argument("--seed", type=_seed, default=0,
+    noise.add_argument("--seed", type=seed_arg, default=0,
                        help="seed of the eq (28) uncertainties (default 0)")
     noise.add_argument("--no-noise", action="store_true",
                        help="fly from the exact initial state with no input perturbation")
-    sim.add_argument("--duration", type=_positive("duration"), default=None,
+    sim.add_argument("--duration", type=positive("duration"), default=None,
                      help="seconds to fly (default: the path's T = 10 s)")
-    sim.add_argument("--rate", type=_positive("control rate"), default=DEFAULT_CONTROL_RATE,
+    sim.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
                      help=f"control rate in Hz (default {DEFAULT_CONTROL_RATE:g})")
-    sim.add_argument("--physics-rate", type=_positive("physics rate"), default=DEFAULT_PHYSICS_RATE,
+    sim.add_argument("--physics-rate", type=positive("physics rate"), default=DEFAULT_PHYSICS_RATE,
                      help=f"plant RK4 rate in Hz (default {DEFAULT_PHYSICS_RATE:g})")
     sim.add_argument("--airframe", default=None, help="plant airframe TOML (default ux5)")
     sim.add_argument("--controller-airframe", default=None,
                      help="controller's model airframe TOML (default: the plant's)")
     sim.add_argument("--csv", type=Path, default=None, help="write one row per control step")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
+    sim.set_defaults(func=cmd_sim)
+    for module in SUBCOMMAND_MODULES:
+        importlib.import_module(module).register(sub)
     return parser
 
 
@@ -137,13 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        if args.command == "sim":
-            return cmd_sim(args)
+        return int(args.func(args))
     except (UsageError, AirframeError, KeyError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
         print(f"tailsitter: error: {msg}", file=sys.stderr)
         return 2
-    return 2
 
 
 if __name__ == "__main__":

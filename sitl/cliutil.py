@@ -1,0 +1,43 @@
+"""Shared pieces of the ``tailsitter`` command line: one-line usage errors and value parsers.
+
+Each subcommand module defines ``register(subparsers)``, adding its parser with
+``set_defaults(func=handler)``; a handler returns the exit code. Raise ``UsageError`` for bad
+input: ``tailsitter`` prints it on one line and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+class UsageError(Exception):
+    """Bad command-line input: reported on one line, exit code 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        raise UsageError(message)
+
+
+def positive(kind: str):
+    def parse(text: str) -> float:
+        try:
+            val = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{kind} must be a number, got {text!r}") from None
+        if not (math.isfinite(val) and val > 0):
+            raise argparse.ArgumentTypeError(f"{kind} must be a positive number, got {text!r}")
+        return val
+
+    return parse
+
+
+def seed_arg(text: str) -> int:
+    try:
+        val = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
+    if val < 0:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}")
+    return val

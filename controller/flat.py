@@ -18,6 +18,7 @@ from sitl.airframe import Airframe
 # Below these magnitudes a map is treated as undefined (units: N for forces, m^2/s^2 for v_x |v|).
 FORCE_EPS = 1e-9
 AIRFLOW_EPS = 1e-9
+SPEED_EPS = 1e-9
 
 
 class SingularFlatMapError(ValueError):
@@ -52,6 +53,14 @@ def _sign_fz(az: float, af: Airframe) -> float:
     return 1.0 if fz > 0 else -1.0
 
 
+def _check_speed(vx: float, vy: float, vz: float) -> None:
+    if vx * vx + vy * vy + vz * vz < SPEED_EPS**2:
+        raise SingularFlatMapError(
+            f"eq (8) rates undefined at |v| = 0: the aerodynamic terms k |v| v are not "
+            f"differentiable there (v = ({vx}, {vy}, {vz}) m/s)"
+        )
+
+
 def _check_theta(ax: float, ay: float, az: float, theta: float) -> None:
     if not np.isfinite(theta):
         raise SingularFlatMapError(f"eq (8) undefined at p'' = ({ax}, {ay}, {az})")
@@ -62,9 +71,13 @@ def attitude_jet(s: FlatOutput, af: Airframe) -> AttitudeJet:
     (vx, vy, vz), (ax, ay, az), (jx, jy, jz), (sx, sy, sz) = (s.p[k].tolist() for k in range(1, 5))
     psi, dpsi, ddpsi = s.psi.tolist()
     sgn = _sign_fz(az, af)
-    phi, theta, dphi, dtheta, ddphi, ddtheta = gen.attitude_accels(
-        vx, vy, vz, ax, ay, az, psi, af.m, af.g, af.kL, sgn, jx, jy, jz, dpsi, sx, sy, sz, ddpsi
-    )
+    _check_speed(vx, vy, vz)
+    try:
+        phi, theta, dphi, dtheta, ddphi, ddtheta = gen.attitude_accels(
+            vx, vy, vz, ax, ay, az, psi, af.m, af.g, af.kL, sgn, jx, jy, jz, dpsi, sx, sy, sz, ddpsi
+        )
+    except (ZeroDivisionError, ValueError):
+        raise SingularFlatMapError(f"eq (8) undefined at p' = {s.p[1]}, p'' = {s.p[2]}") from None
     _check_theta(ax, ay, az, theta)
     return AttitudeJet(
         np.array([psi, phi, theta]), np.array([dpsi, dphi, dtheta]), np.array([ddpsi, ddphi, ddtheta])
@@ -76,9 +89,13 @@ def flat_state(s: FlatOutput, af: Airframe) -> np.ndarray:
     (vx, vy, vz), (ax, ay, az), (jx, jy, jz) = (s.p[k].tolist() for k in range(1, 4))
     psi, dpsi = float(s.psi[0]), float(s.psi[1])
     sgn = _sign_fz(az, af)
-    phi, theta, dphi, dtheta = gen.attitude_rates(
-        vx, vy, vz, ax, ay, az, psi, af.m, af.g, af.kL, sgn, jx, jy, jz, dpsi
-    )
+    _check_speed(vx, vy, vz)
+    try:
+        phi, theta, dphi, dtheta = gen.attitude_rates(
+            vx, vy, vz, ax, ay, az, psi, af.m, af.g, af.kL, sgn, jx, jy, jz, dpsi
+        )
+    except (ZeroDivisionError, ValueError):
+        raise SingularFlatMapError(f"eq (8) undefined at p' = {s.p[1]}, p'' = {s.p[2]}") from None
     _check_theta(ax, ay, az, theta)
     cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)
     x, y, z = s.p[0].tolist()

@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from sitl.airframe import Airframe
-from sitl.dynamics import INPUT_NAMES, STATE_NAMES, NonFiniteError, check_finite, xi_dot
+from sitl.dynamics import (
+    INPUT_NAMES,
+    STATE_NAMES,
+    GimbalLockError,
+    NonFiniteError,
+    check_finite,
+    xi_dot,
+)
 from sitl.uncertainty import NO_NOISE, Uncertainty
 
 DEFAULT_PHYSICS_RATE = 1000.0  # Hz
@@ -62,12 +69,17 @@ class Plant:
         self.saturated += clipped != u
         af, h = self.airframe, self.dt
         xi = self.xi
-        for _ in range(n):
-            k1 = xi_dot(xi, clipped, af)
-            k2 = xi_dot(xi + (0.5 * h) * k1, clipped, af)
-            k3 = xi_dot(xi + (0.5 * h) * k2, clipped, af)
-            k4 = xi_dot(xi + h * k3, clipped, af)
-            xi = xi + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        try:
+            for _ in range(n):
+                k1 = xi_dot(xi, clipped, af)
+                k2 = xi_dot(xi + (0.5 * h) * k1, clipped, af)
+                k3 = xi_dot(xi + (0.5 * h) * k2, clipped, af)
+                k4 = xi_dot(xi + h * k3, clipped, af)
+                xi = xi + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        except GimbalLockError:
+            raise
+        except (ValueError, OverflowError):  # math.cos(inf) and friends inside a stage
+            xi = np.full(12, np.nan)
         if not np.all(np.isfinite(xi)):
             raise NonFiniteError(
                 f"plant state became non-finite at t = {self.t + dt:.6f} s; kept the state of "

@@ -37,3 +37,44 @@ class OpenLoop:
 
     def step(self, t: float, xi: np.ndarray) -> np.ndarray:
         return flat_input(self.reference.sigma(t), self.airframe)
+
+
+class HoldCompensation:
+    """Sample-and-hold compensation of the feed-forward, around any controller.
+
+    The plant holds each input for one control period dt, so the reference input the law
+    applies at t_k is, on average over the hold, half a period stale: an error of order dt in
+    the held input (a 2 cm position error on the acrobatic turn at 250 Hz, like a 1 mN thrust
+    bias). This wrapper adds the drift of the reference input over the hold interval,
+        u_k = law(t_k, xi_k) + (Upsilon[sigma_d(t_k + dt)] - Upsilon[sigma_d(t_k)]) / 2,
+    so that the held input matches the trapezoidal average of the feed-forward: order dt^2.
+    The correction depends only on the reference, so it adds no loop around the law; one
+    flat-map evaluation per step (Upsilon[sigma_d(t_k)] is kept from the step before).
+    See docs/controllers.md for the measured effect.
+    """
+
+    def __init__(self, inner: Controller, reference: Reference, airframe: Airframe,
+                 control_rate: float) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.reference = reference
+        self.airframe = airframe
+        self.dt = 1.0 / control_rate
+        self._cached: tuple[float, np.ndarray] | None = None  # (t, Upsilon[sigma_d(t)])
+
+    @property
+    def internals(self) -> dict[str, float]:
+        return getattr(self.inner, "internals", {})
+
+    def _feedforward(self, t: float) -> np.ndarray:
+        if self._cached is not None and abs(self._cached[0] - t) < 1e-9:
+            return self._cached[1]
+        return flat_input(self.reference.sigma(t), self.airframe)
+
+    def step(self, t: float, xi: np.ndarray) -> np.ndarray:
+        u = self.inner.step(t, xi)
+        u_now = self._feedforward(t)
+        t_next = t + self.dt
+        u_next = flat_input(self.reference.sigma(t_next), self.airframe)
+        self._cached = (t_next, u_next)
+        return u + 0.5 * (u_next - u_now)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from controller.base import Controller, OpenLoop, Reference
+from controller.base import Controller, HoldCompensation, OpenLoop, Reference
 from sitl.airframe import Airframe
 
 # Table III as reconstructed in the errata: the Theta-inverse is singular on the acrobatic turn
@@ -31,11 +31,34 @@ def allocation_error(controller: str, path: str) -> str | None:
 
 
 def make_controller(
-    name: str, reference: Reference, airframe: Airframe, control_rate: float
+    name: str,
+    reference: Reference,
+    airframe: Airframe,
+    control_rate: float,
+    hold_compensation: bool = True,
 ) -> Controller:
-    """Build the named controller for ``reference`` with the controller-side ``airframe``."""
+    """Build the named controller for ``reference`` with the controller-side ``airframe``.
+
+    With ``hold_compensation`` (the default) the feed-forward's drift over each hold interval
+    is compensated (``controller.base.HoldCompensation``).
+    """
+    law = build_law(name, reference, airframe, control_rate)
+    if not hold_compensation:
+        return law
+    return HoldCompensation(law, reference, airframe, control_rate)
+
+
+def build_law(name: str, reference: Reference, airframe: Airframe, control_rate: float) -> Controller:
+    """The named control law itself, evaluated at the sampling instants."""
     if name == "open-loop":
         return OpenLoop(reference, airframe)
-    if name in CLOSED_LOOP:
-        raise NotImplementedError(f"controller {name!r} is not built yet")
+    if name == "csfl":
+        from controller.csfl import CSFL
+
+        return CSFL(reference, airframe, control_rate)
+    if name in ("psi-dfl-nim", "psi-dfl-rim", "theta-dfl-nim", "theta-dfl-rim"):
+        from controller.dfl import DFL
+
+        inverse, _, method = name.split("-")
+        return DFL(reference, airframe, control_rate, inverse, method)
     raise KeyError(f"unknown controller {name!r}; choose one of: {', '.join(CONTROLLER_NAMES)}")

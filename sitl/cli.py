@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.registry import CONTROLLER_NAMES, make_controller
+from controller.registry import CONTROLLER_NAMES, allocation_error, make_controller
 from missions.paths import DEFAULT_PATH, PATH_NAMES, get_path
 from sitl.airframe import AirframeError, load_airframe
 from sitl.cliutil import Parser, UsageError, positive, seed_arg
@@ -19,7 +19,7 @@ from sitl.plant import DEFAULT_PHYSICS_RATE
 from sitl.simulate import CSV_COLUMNS, DEFAULT_CONTROL_RATE, SimResult, simulate
 
 # Modules that add subcommands through ``register(subparsers)`` (see sitl/cliutil.py).
-SUBCOMMAND_MODULES: tuple[str, ...] = ()
+SUBCOMMAND_MODULES: tuple[str, ...] = ("sitl.experiment_cli", "mavlink_bridge.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--airframe", default=None, help="plant airframe TOML (default ux5)")
     sim.add_argument("--controller-airframe", default=None,
                      help="controller's model airframe TOML (default: the plant's)")
+    sim.add_argument("--force", action="store_true",
+                     help="fly a controller on a path where table III says its inverse is singular")
+    sim.add_argument("--no-hold-compensation", action="store_true",
+                     help="apply the law's output as is (no feed-forward hold correction)")
     sim.add_argument("--csv", type=Path, default=None, help="write one row per control step")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
     sim.set_defaults(func=cmd_sim)
@@ -66,7 +70,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     path = get_path(args.path)
     duration = args.duration if args.duration is not None else path.duration
     seed = None if args.no_noise else args.seed
-    ctrl = make_controller(args.controller, path, ctrl_af, args.rate)
+    refusal = allocation_error(args.controller, args.path)
+    if refusal and not args.force:
+        raise UsageError(refusal)
+    ctrl = make_controller(args.controller, path, ctrl_af, args.rate,
+                           hold_compensation=not args.no_hold_compensation)
     if args.csv is not None and not args.csv.parent.exists():
         raise UsageError(f"--csv: folder {args.csv.parent} does not exist")
     try:

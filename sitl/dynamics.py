@@ -48,6 +48,20 @@ def euler_rates(phi: float, theta: float, w: np.ndarray) -> tuple[float, float, 
     return dpsi, cth * wx + sth * wz, wy - sin(phi) * dpsi
 
 
+def euler_accels(
+    phi: float, theta: float, rates: tuple[float, float, float], w: np.ndarray, dw: np.ndarray
+) -> tuple[float, float, float]:
+    """(ddpsi, ddphi, ddtheta): the time derivative of ``euler_rates`` given omega''' and its rate."""
+    dpsi, dphi, dtheta = rates
+    cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)
+    wx, wz = float(w[0]), float(w[2])
+    dwx, dwy, dwz = float(dw[0]), float(dw[1]), float(dw[2])
+    ddpsi = (-cth * dtheta * wx - sth * dwx - sth * dtheta * wz + cth * dwz) / cph + dpsi * sph / cph * dphi
+    ddphi = -sth * dtheta * wx + cth * dwx + cth * dtheta * wz + sth * dwz
+    ddtheta = dwy - cph * dphi * dpsi - sph * ddpsi
+    return ddpsi, ddphi, ddtheta
+
+
 def body_rate(phi: float, theta: float, dpsi: float, dphi: float, dtheta: float) -> np.ndarray:
     """omega''' from the angle rates, eq (1)."""
     cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)

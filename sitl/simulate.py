@@ -119,8 +119,9 @@ def simulate(
             ts[k], xis[k], us[k] = t, xi, u
             rows = k + 1
             plant.step(u, dt)
-        except (NonFiniteError, GimbalLockError, SingularFlatMapError) as exc:
-            diverged = f"t = {t:.3f} s: {exc}"
+        except (NonFiniteError, GimbalLockError, SingularFlatMapError, OverflowError,
+                np.linalg.LinAlgError) as exc:
+            diverged = f"t = {t:.3f} s: {type(exc).__name__}: {exc}"
             break
     wall = time.perf_counter() - start
     return SimResult(ts[:rows], xis[:rows], xids[:rows], us[:rows], plant.saturated.copy(), wall, diverged)

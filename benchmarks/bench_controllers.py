@@ -1,0 +1,124 @@
+"""Wall cost of one control step, and the in-process closed-loop real-time factor, per controller.
+
+For every controller name of ``controller.registry`` that builds (one raising NotImplementedError
+is listed as "not built") this flies ``--path`` from the eq (28) uncertainties of ``--seed``:
+
+* step cost: each ``step(t, xi)`` call timed with ``perf_counter_ns`` inside a closed-loop flight
+  (dynamic controllers must be called in sequence, so the steps are timed in flight); median and
+  99th percentile over all steps of ``--repeat`` flights;
+* real-time factor: simulated seconds / wall seconds of ``sitl.simulate.simulate`` (plant RK4 at
+  1 kHz, controller at ``--rate``, reference evaluation), untimed controller, best of the repeats.
+
+Prints a table, then one JSON line. Run:  .venv/bin/python benchmarks/bench_controllers.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from controller.registry import ALLOCATION, CONTROLLER_NAMES, make_controller
+from missions.paths import PATH_NAMES, get_path
+from sitl.airframe import load_airframe
+from sitl.simulate import DEFAULT_CONTROL_RATE, simulate
+
+
+class Timed:
+    """A controller whose ``step`` calls are timed (ns)."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.ns: list[int] = []
+
+    def step(self, t: float, xi: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter_ns()
+        u = self.inner.step(t, xi)
+        self.ns.append(time.perf_counter_ns() - t0)
+        return u
+
+
+def bench(name: str, path: str, duration: float, seed: int, rate: float, repeat: int) -> dict:
+    af = load_airframe()
+    ref = get_path(path)
+    try:
+        make_controller(name, ref, af, rate)
+    except NotImplementedError as exc:
+        return {"controller": name, "path": path, "status": f"not built: {exc}"}
+    steps: list[int] = []
+    rtf: list[float] = []
+    diverged = None
+    for _ in range(repeat):
+        timed = Timed(make_controller(name, ref, af, rate))
+        res = simulate(ref, timed, af, duration, seed, rate)
+        steps.extend(timed.ns)
+        diverged = diverged or res.diverged
+        res = simulate(ref, make_controller(name, ref, af, rate), af, duration, seed, rate)
+        rtf.append(res.steps / rate / res.wall_s)
+    us = np.array(steps) / 1e3
+    return {
+        "controller": name,
+        "path": path,
+        "status": "diverged" if diverged else "ok",
+        "steps_timed": len(steps),
+        "step_median_us": float(np.median(us)),
+        "step_p99_us": float(np.percentile(us, 99)),
+        "step_max_us": float(us.max()),
+        "realtime_factor": max(rtf),
+        "realtime_factor_median": statistics.median(rtf),
+        "budget_us": 1e6 / rate,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--path", default="ascending-turn", choices=PATH_NAMES,
+                    help="path to fly (default ascending-turn, allocated to every controller)")
+    ap.add_argument("--controllers", default=",".join(CONTROLLER_NAMES),
+                    help="comma-separated names (default: all registered)")
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rate", type=float, default=DEFAULT_CONTROL_RATE)
+    ap.add_argument("--repeat", type=int, default=3, help="flights per controller (default 3)")
+    args = ap.parse_args(argv)
+    names = [n for n in args.controllers.split(",") if n]
+    for n in names:
+        if n not in CONTROLLER_NAMES:
+            print(f"bench_controllers: unknown controller {n!r}; choose from {', '.join(CONTROLLER_NAMES)}",
+                  file=sys.stderr)
+            return 2
+    if not (args.duration > 0 and args.rate > 0 and args.repeat >= 1):
+        print("bench_controllers: --duration, --rate and --repeat must be positive", file=sys.stderr)
+        return 2
+    rows = []
+    for n in names:
+        path = args.path
+        if n != "open-loop" and n not in ALLOCATION[path]:
+            path = next(p for p, cs in ALLOCATION.items() if n in cs)
+        rows.append(bench(n, path, args.duration, args.seed, args.rate, args.repeat))
+    print(f"{'controller':<16} {'path':<15} {'median us':>10} {'p99 us':>9} {'max us':>9} "
+          f"{'RT factor':>10}  status")
+    for r in rows:
+        if "step_median_us" in r:
+            print(f"{r['controller']:<16} {r['path']:<15} {r['step_median_us']:>10.1f} "
+                  f"{r['step_p99_us']:>9.1f} {r['step_max_us']:>9.1f} {r['realtime_factor']:>9.1f}x  "
+                  f"{r['status']}")
+        else:
+            dash = "-"
+            print(f"{r['controller']:<16} {r['path']:<15} {dash:>10} {dash:>9} {dash:>9} {dash:>10}  "
+                  f"{r['status']}")
+    print(json.dumps({"benchmark": "controllers", "python": platform.python_version(),
+                      "machine": platform.machine(), "control_rate": args.rate,
+                      "duration": args.duration, "seed": args.seed, "repeat": args.repeat,
+                      "results": rows}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

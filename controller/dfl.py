@@ -1,0 +1,230 @@
+"""Psi- and Theta-DFL (sections III-B to III-D, eqs 11-22) with a numerical (NIM) or real-time
+Newton-Raphson (RIM) inverse of the flat map.
+
+Per control step, from the measured state xi:
+
+1. invert the flat map: zeta = Xi^-1(xi, gamma) (eq 11 for Psi, eq 12 for Theta), giving the
+   extended state chi = (p, p', p'', p''', psi, psi') (eq 16);
+2. virtual input nu = nu_d - sum K_i Delta sigma^(i) (eqs 13-14, errata E9);
+3. input u = Upsilon(p', p'', p''', nu, psi, psi', nu_psi) (eq 15);
+4. integrate the controller's own states over the hold interval: gamma' = Gamma nu (eq 22) and,
+   for RIM, the proxy lambda of eq (21).
+
+Which variables are dependent (zeta) and which independent (gamma), errata E8:
+
+* Psi:   zeta = (p, p', psi, psi', p'', z'''),        gamma = (x''', y''')
+* Theta: zeta = (p, p', psi, psi', x'', y'', x''', y'''), gamma = (z'', z''')
+
+NIM solves the non-trivial part of zeta (4 unknowns) every step with ``scipy.optimize.root``
+on Xi(zeta, gamma) - xi = 0 in (phi, theta, phi', theta'), with the analytic Jacobian generated
+by ``tools/gen_flat.py``, warm-started from the previous step, to ``NIM_XTOL``.
+
+RIM follows eqs (18)-(21). zeta' (explicit part) comes from the first equations of eq (17) and
+its time derivative, which are affine in p'' given the state: Psi: zeta' = p'' from (A, B, C),
+proxy lambda = z'''; Theta: zeta' = (x'', y'') from (A, B), proxy lambda = (x''', y''').
+k'' is the residual of the remaining equations (D for Psi; C, D for Theta) and lambda follows
+lambda' = -(d_lambda k'')^-1 (alpha k'' + d_xi k'' xi' + d_gamma k'' gamma'), integrated over the
+hold interval so that the Newton part decays exactly as exp(-alpha dt) per step.
+"""
+
+from __future__ import annotations
+
+from math import exp, pi
+
+import numpy as np
+from scipy.optimize import root
+
+from controller import _flat_codegen as gen
+from controller.base import Reference
+from controller.flat import FlatOutput, SingularFlatMapError, flat_input
+from controller.gains import DFLGains
+from sitl.airframe import Airframe
+from sitl.dynamics import euler_accels, euler_rates, xi_dot
+
+NIM_XTOL = 1e-12  # relative step tolerance of scipy's hybrd on the 4 unknowns
+RIM_ALPHA = 100.0  # 1/s, convergence rate of k'' (eq 20): time constant 10 ms = 2.5 control periods
+
+# Indices into w = (vx, vy, vz, psi, phi, theta, dpsi, dphi, dtheta, ax, ay, az, jx, jy, jz),
+# the arguments of the generated inverse_equations (residual rows A, B, C, D).
+_A = slice(9, 12)  # p''
+_J = slice(12, 15)  # p'''
+
+
+class _Inverse:
+    """Which unknowns are explicit, which are the proxy, and how gamma moves (one per DFL)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        if name == "psi":
+            self.expl_idx, self.expl_rows = [9, 10, 11], [0, 1, 2]
+            self.lam_idx, self.k_rows = [14], [3]
+            self.gamma_idx = [12, 13]  # x''', y'''
+        elif name == "theta":
+            self.expl_idx, self.expl_rows = [9, 10], [0, 1]
+            self.lam_idx, self.k_rows = [12, 13], [2, 3]
+            self.gamma_idx = [11, 14]  # z'', z'''
+        else:
+            raise ValueError(f"unknown inverse {name!r}; choose psi or theta")
+        self.unknown_idx = self.expl_idx + self.lam_idx  # the non-trivial part of zeta
+        known = set(self.unknown_idx)
+        self.rest_idx = [i for i in range(15) if i not in known]  # state-driven and gamma entries
+
+    def gamma_rate(self, gamma: np.ndarray, nu: np.ndarray) -> np.ndarray:
+        if self.name == "psi":
+            return nu[0:2].copy()  # (x''', y''')' = (nu_x, nu_y): Gamma selects nu_x, nu_y
+        return np.array([gamma[1], nu[2]])  # (z'', z''')' = (z''', nu_z)
+
+    def advance_gamma(self, gamma: np.ndarray, nu: np.ndarray, dt: float) -> np.ndarray:
+        """Exact integration of gamma over a hold interval with nu held."""
+        if self.name == "psi":
+            return gamma + dt * nu[0:2]
+        return np.array([gamma[0] + dt * gamma[1] + 0.5 * dt * dt * nu[2], gamma[1] + dt * nu[2]])
+
+
+class DFL:
+    """Dynamic feedback linearization controller with a Psi- or Theta-inverse, NIM or RIM."""
+
+    def __init__(
+        self,
+        reference: Reference,
+        airframe: Airframe,
+        control_rate: float,
+        inverse: str,
+        method: str,
+        alpha: float = RIM_ALPHA,
+        gains: DFLGains | None = None,
+    ) -> None:
+        if method not in ("nim", "rim"):
+            raise ValueError(f"unknown inverse method {method!r}; choose nim or rim")
+        if not alpha > 0:
+            raise ValueError(f"RIM rate alpha must be positive, got {alpha}")
+        self.inv = _Inverse(inverse)
+        self.method = method
+        self.name = f"{inverse}-dfl-{method}"
+        self.reference = reference
+        self.af = airframe
+        self.dt = 1.0 / control_rate
+        self.alpha = alpha
+        self.newton_factor = 1.0 - exp(-alpha * self.dt)
+        self.gains = gains or DFLGains.paper(control_rate)
+        self._K = np.vstack([self.gains.xy, self.gains.xy, self.gains.z])  # (3, 4)
+        self._phys = (airframe.m, airframe.g, airframe.kL)
+        # Controller states: gamma (and lambda for RIM) start on the reference at t = 0.
+        s0 = reference.sigma(0.0)
+        jet0 = np.concatenate([s0.p[2], s0.p[3]])  # (p'', p''') at t = 0, w[9:15]
+        self.gamma = jet0[np.array(self.inv.gamma_idx) - 9].copy()
+        self.lam = jet0[np.array(self.inv.lam_idx) - 9].copy()
+        self._guess = jet0[np.array(self.inv.unknown_idx) - 9].copy()  # NIM warm start
+        self.internals: dict[str, float] = {}
+
+    # -- the inverse -----------------------------------------------------------------------
+    def _measured(self, xi: np.ndarray) -> np.ndarray:
+        """w with the state entries filled (v, angles, angle rates) and p'', p''' zero."""
+        w = np.zeros(15)
+        w[0:3] = xi[6:9]
+        w[3:6] = xi[3:6]
+        w[6:9] = euler_rates(xi[4], xi[5], xi[9:12])
+        return w
+
+    def _equations(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = gen.inverse_equations(*w.tolist(), *self._phys)
+        return np.array(out[0:4]), np.array(out[4:]).reshape(4, 15)
+
+    def _solve_nim(self, w: np.ndarray) -> None:
+        """Fill the unknown entries of w by solving Xi(zeta, gamma) = xi numerically."""
+        idx = self.inv.unknown_idx
+        cols = [i - 9 for i in idx]
+        target = np.array([w[4], w[5], w[7], w[8]])  # phi, theta, dphi, dtheta
+        vx, vy, vz, psi = w[0:4].tolist()
+        dpsi = float(w[6])
+        m, g, kL = self._phys
+        sgn_box = [1.0]
+
+        def residual(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            ww = w.copy()
+            ww[idx] = x
+            ax, ay, az, jx, jy, jz = ww[9:15].tolist()
+            sgn = 1.0 if az + g > 0 else -1.0
+            sgn_box[0] = sgn
+            out = gen.attitude_rates_jacobian(vx, vy, vz, ax, ay, az, psi, m, g, kL, sgn,
+                                              jx, jy, jz, dpsi)
+            r = np.array(out[0:4]) - target
+            r[1] = (r[1] + pi) % (2 * pi) - pi
+            J = np.array(out[4:]).reshape(4, 6)[:, cols]
+            return r, J
+
+        sol = root(residual, self._guess, jac=True, method="hybr", options={"xtol": NIM_XTOL})
+        r, _ = residual(sol.x)
+        if not np.all(np.isfinite(sol.x)) or np.abs(r).max() > 1e-6:
+            raise SingularFlatMapError(
+                f"{self.name}: numerical inverse failed ({sol.message.strip()}), residual "
+                f"{np.abs(r).max():.3g}"
+            )
+        self._guess = sol.x
+        w[idx] = sol.x
+        self.internals = {"nim_nfev": float(sol.nfev), "nim_residual": float(np.abs(r).max())}
+
+    def _solve_rim(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Fill zeta' = k'(xi, gamma, lambda) (eq 18); return k'' (eq 19), d_lambda k'', and J."""
+        inv = self.inv
+        w[inv.lam_idx] = self.lam
+        G, J = self._equations(w)
+        # The explicit equations are affine in zeta': one linear solve is exact.
+        Fa = J[np.ix_(inv.expl_rows, inv.expl_idx)]
+        try:
+            delta = np.linalg.solve(Fa, -G[inv.expl_rows])
+        except np.linalg.LinAlgError:
+            raise SingularFlatMapError(f"{self.name}: explicit inverse k' is singular here") from None
+        w[inv.expl_idx] += delta
+        # The Jacobian's state columns depend on zeta': evaluate everything at the solution.
+        G, J = self._equations(w)
+        k2 = G[inv.k_rows]
+        Ka = J[np.ix_(inv.k_rows, inv.expl_idx)]
+        # d zeta'/d lambda from the explicit equations, then the total d k''/d lambda.
+        dz_dlam = -np.linalg.solve(Fa, J[np.ix_(inv.expl_rows, inv.lam_idx)])
+        dk_dlam = J[np.ix_(inv.k_rows, inv.lam_idx)] + Ka @ dz_dlam
+        return k2, dk_dlam, J
+
+    def _advance_lambda(self, xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: np.ndarray,
+                        k2: np.ndarray, dk_dlam: np.ndarray, J: np.ndarray) -> None:
+        """Eq (21) over one hold interval."""
+        inv = self.inv
+        xidot = xi_dot(xi, u, self.af)
+        wdot = np.zeros(15)
+        wdot[0:3] = xidot[6:9]
+        wdot[3:6] = w[6:9]
+        wdot[6:9] = euler_accels(xi[4], xi[5], tuple(w[6:9].tolist()), xi[9:12], xidot[9:12])
+        wdot[inv.gamma_idx] = inv.gamma_rate(self.gamma, nu)
+        rest = inv.rest_idx
+        # d/dt of zeta' with lambda held (implicit differentiation of the explicit equations).
+        Fa = J[np.ix_(inv.expl_rows, inv.expl_idx)]
+        dzeta = -np.linalg.solve(Fa, J[np.ix_(inv.expl_rows, rest)] @ wdot[rest])
+        k2_dot = (J[np.ix_(inv.k_rows, rest)] @ wdot[rest]
+                  + J[np.ix_(inv.k_rows, inv.expl_idx)] @ dzeta)
+        step = self.newton_factor * k2 + self.dt * k2_dot
+        self.lam = self.lam - np.linalg.solve(dk_dlam, step)
+        self.internals = {
+            **{f"lambda{i}": float(v) for i, v in enumerate(self.lam)},
+            **{f"k2_{i}": float(v) for i, v in enumerate(k2)},
+        }
+
+    # -- the control law -------------------------------------------------------------------
+    def step(self, t: float, xi: np.ndarray) -> np.ndarray:
+        w = self._measured(xi)
+        w[self.inv.gamma_idx] = self.gamma
+        if self.method == "nim":
+            self._solve_nim(w)
+        else:
+            k2, dk_dlam, J = self._solve_rim(w)
+        ref = self.reference.sigma(t)
+        chi = np.vstack([xi[0:3], w[0:3], w[_A], w[_J]])  # (4, 3): p, p', p'', p'''
+        err = chi - ref.p[0:4]
+        nu = ref.p[4] - np.einsum("ik,ki->i", self._K, err)
+        dpsi_err = ((xi[3] - ref.psi[0] + pi) % (2 * pi)) - pi
+        nu_psi = ref.psi[2] - self.gains.psi[0] * dpsi_err - self.gains.psi[1] * (w[6] - ref.psi[1])
+        p = np.vstack([chi, nu[None, :]])
+        u = flat_input(FlatOutput(p, np.array([xi[3], w[6], nu_psi])), self.af)
+        if self.method == "rim":
+            self._advance_lambda(xi, u, w, nu, k2, dk_dlam, J)
+        self.gamma = self.inv.advance_gamma(self.gamma, nu, self.dt)
+        return u

@@ -1,0 +1,108 @@
+"""The command microservice: COMMAND_LONG and COMMAND_INT, each answered by one COMMAND_ACK.
+
+Supported: arm/disarm (400), set mode (176, PX4 and ArduPlane numbering), mission start (300),
+set current mission item (224), request message (512), set message interval (511), get home
+position (410), request autopilot capabilities (520). Anything else: MAV_RESULT_UNSUPPORTED.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from mavlink_bridge.heartbeat import MODE_FLAG_AUTO, MODE_FLAG_CUSTOM, MODE_HOLD, MODE_MISSION
+
+if TYPE_CHECKING:
+    from mavlink_bridge.link import Link
+    from mavlink_bridge.node import Autopilot
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+DENIED = mavlink.MAV_RESULT_DENIED
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+FAILED = mavlink.MAV_RESULT_FAILED
+
+# DO_SET_MODE custom modes: PX4 (main, sub) pairs and ArduPlane numbers (param2 alone).
+PX4_MODES = {(4, 4): MODE_MISSION, (4, 3): MODE_HOLD}
+ARDUPLANE_MODES = {10: MODE_MISSION, 12: MODE_HOLD}
+
+
+def mode_of(p1: float, p2: float, p3: float) -> str | None:
+    """Our mode named by DO_SET_MODE's (base mode, custom mode, custom sub-mode), or None."""
+    base, main, sub = int(p1), int(p2), int(p3)
+    if base & MODE_FLAG_CUSTOM:
+        if (main, sub) in PX4_MODES:
+            return PX4_MODES[(main, sub)]
+        if sub == 0 and main in ARDUPLANE_MODES:
+            return ARDUPLANE_MODES[main]
+        return None
+    return MODE_MISSION if base & MODE_FLAG_AUTO else MODE_HOLD
+
+
+class CommandService:
+    def __init__(self, ap: Autopilot) -> None:
+        self.ap = ap
+        self.handlers = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self.arm_disarm,
+            mavlink.MAV_CMD_DO_SET_MODE: self.set_mode,
+            mavlink.MAV_CMD_MISSION_START: self.mission_start,
+            mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: self.set_current,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self.request_message,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self.set_message_interval,
+            mavlink.MAV_CMD_GET_HOME_POSITION: self.get_home,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self.capabilities,
+        }
+
+    def handle(self, link: Link, msg, now: float) -> None:
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        if msg.get_type() == "COMMAND_INT":
+            p += [msg.x, msg.y, msg.z]
+        else:
+            p += [msg.param5, msg.param6, msg.param7]
+        handler = self.handlers.get(msg.command)
+        result = UNSUPPORTED if handler is None else handler(link, p, now)
+        link.send(self.ap.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                 msg.get_srcComponent()))
+
+    # -- handlers: each returns a MAV_RESULT ------------------------------------------------
+    def arm_disarm(self, link: Link, p: list, now: float) -> int:
+        ap = self.ap
+        if p[0] == 1.0:
+            reason = ap.arm_refusal(now)
+            if reason is not None:
+                ap.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Arming denied: {reason}")
+                return DENIED
+            ap.set_armed(True)
+            return ACCEPTED
+        if p[0] == 0.0:
+            ap.set_armed(False)
+            return ACCEPTED
+        return DENIED
+
+    def set_mode(self, link: Link, p: list, now: float) -> int:
+        mode = mode_of(p[0], p[1], p[2])
+        if mode is None:
+            self.ap.statustext(mavlink.MAV_SEVERITY_WARNING,
+                               f"Mode {int(p[1])}/{int(p[2])} unknown: use Mission or Hold")
+            return DENIED
+        return ACCEPTED if self.ap.set_mode(mode) else DENIED
+
+    def mission_start(self, link: Link, p: list, now: float) -> int:
+        return ACCEPTED if self.ap.set_mode(MODE_MISSION) else DENIED
+
+    def set_current(self, link: Link, p: list, now: float) -> int:
+        return ACCEPTED if self.ap.mission.set_current(int(p[0])) else DENIED
+
+    def request_message(self, link: Link, p: list, now: float) -> int:
+        return ACCEPTED if self.ap.telemetry.send_now(int(p[0]), now, link) else DENIED
+
+    def set_message_interval(self, link: Link, p: list, now: float) -> int:
+        return ACCEPTED if self.ap.telemetry.set_interval(int(p[0]), p[1]) else DENIED
+
+    def get_home(self, link: Link, p: list, now: float) -> int:
+        self.ap.telemetry.send_now(mavlink.MAVLINK_MSG_ID_HOME_POSITION, now, link)
+        return ACCEPTED
+
+    def capabilities(self, link: Link, p: list, now: float) -> int:
+        self.ap.telemetry.send_now(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now, link)
+        return ACCEPTED

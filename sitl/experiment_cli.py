@@ -1,0 +1,103 @@
+"""``tailsitter experiment``: the paper's Monte-Carlo campaign (section IV), see sitl/experiment.py."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from controller.registry import CLOSED_LOOP
+from missions.paths import PATH_NAMES
+from sitl.airframe import load_airframe
+from sitl.cliutil import UsageError, positive, seed_arg
+from sitl.experiment import (
+    DEFAULT_RUNS,
+    DEFAULT_SAVE_EVERY,
+    DEFAULT_SEED,
+    Campaign,
+    CampaignError,
+    run_campaign,
+)
+from sitl.plant import DEFAULT_PHYSICS_RATE
+from sitl.simulate import DEFAULT_CONTROL_RATE
+
+
+def positive_int(kind: str):
+    def parse(text: str) -> int:
+        try:
+            val = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{kind} must be a positive integer, got {text!r}") from None
+        if val < 1:
+            raise argparse.ArgumentTypeError(f"{kind} must be a positive integer, got {text!r}")
+        return val
+
+    return parse
+
+
+def name_list(text: str) -> list[str]:
+    """Comma-separated names (the option may also be repeated)."""
+    return [n.strip() for n in text.split(",") if n.strip()]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "experiment",
+        help="the paper's campaign: every allocated (path, controller) pair, N seeded runs each",
+        description="Fly every (path, controller) pair that table III allocates, --runs times each "
+        "from the eq (28) uncertainties, in parallel; write per-run CSV/JSON, a summary table and "
+        "figures 2-4.",
+    )
+    p.add_argument("--paths", type=name_list, action="extend", default=None, metavar="A,B",
+                   help=f"restrict to these paths: {', '.join(PATH_NAMES)} (default all)")
+    p.add_argument("--controllers", type=name_list, action="extend", default=None, metavar="A,B",
+                   help=f"restrict to these controllers: {', '.join(CLOSED_LOOP)} (default all)")
+    p.add_argument("--runs", type=positive_int("runs"), default=DEFAULT_RUNS,
+                   help=f"runs per pair (default {DEFAULT_RUNS})")
+    p.add_argument("--seed", type=seed_arg, default=DEFAULT_SEED,
+                   help=f"base seed; run i of path P flies seed(base, P, i) (default {DEFAULT_SEED})")
+    p.add_argument("--duration", type=positive("duration"), default=None,
+                   help="seconds per flight (default: each path's T = 10 s)")
+    p.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
+                   help=f"control rate in Hz (default {DEFAULT_CONTROL_RATE:g})")
+    p.add_argument("--physics-rate", type=positive("physics rate"), default=DEFAULT_PHYSICS_RATE,
+                   help=f"plant RK4 rate in Hz (default {DEFAULT_PHYSICS_RATE:g})")
+    p.add_argument("--airframe", default=None, help="plant airframe TOML (default ux5)")
+    p.add_argument("--controller-airframe", default=None,
+                   help="controller's model airframe TOML (default: the plant's)")
+    p.add_argument("--jobs", type=positive_int("jobs"), default=None,
+                   help="local worker processes (default: all cores)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on this Dask distributed scheduler (e.g. tcp://host:8786) instead of "
+                   "local processes; needs the 'dask' extra")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="output folder, must be new or empty (default runs/experiment-<UTC time>)")
+    p.add_argument("--save-every", type=positive_int("save-every"), default=DEFAULT_SAVE_EVERY,
+                   help=f"keep every N-th control step in the per-run CSV (default {DEFAULT_SAVE_EVERY})")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_experiment)
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    if args.jobs is not None and args.scheduler:
+        raise UsageError("--jobs and --scheduler exclude each other (the cluster decides)")
+    plant_af = load_airframe(args.airframe)
+    ctrl_af = load_airframe(args.controller_airframe) if args.controller_airframe else plant_af
+    out = args.out or Path("runs") / time.strftime("experiment-%Y%m%d-%H%M%S", time.gmtime())
+    try:
+        campaign = Campaign(plant_af, ctrl_af, args.paths, args.controllers, args.runs, args.seed,
+                            args.duration, args.rate, args.physics_rate, args.save_every)
+        res = run_campaign(campaign, out, jobs=args.jobs, scheduler=args.scheduler,
+                           progress=not args.no_progress, figures=not args.no_figures,
+                           log=lambda m: print(f"tailsitter experiment: {m}", file=sys.stderr))
+    except CampaignError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"{len(res.summaries)} flights in {res.wall_s:.1f} s -> {res.out}")
+    print((res.out / "summary.md").read_text(), end="")
+    diverged = sum(r["diverged"] for r in res.rows)
+    if diverged:
+        print(f"tailsitter experiment: {diverged} flight(s) diverged (see the per-run JSON)", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,322 @@
+"""The plant process (``tailsitter sitl``): the RK4 plant behind a MAVLink HIL link.
+
+Each control period the plant sends HIL_STATE_QUATERNION stamped with simulated time and waits for
+the HIL_ACTUATOR_CONTROLS that echoes that ``time_usec`` (docs/conventions.md, "MAVLink" and
+"The HIL link"). The vehicle starts held on a launcher at its launch state (the model has no
+propeller wash, so it cannot take off) and is released by the first armed actuator output.
+
+* Lockstep (default): the plant steps only when the answer for the current step has arrived. A
+  lost message is resent after ``resend_timeout`` s of wall time; an answer for an older step
+  (late, or the duplicate of a resend) is ignored; each is counted. While held on the launcher
+  the loop is paced by the wall clock (nothing is simulated, so there is no point spinning).
+* Real time (``speed`` given): one step every ``1 / (control_rate * speed)`` s of wall time;
+  a step whose answer has not arrived holds the last input and counts as late.
+
+The log (``.npz``): per released control step k, t = k / control_rate, the true state xi (before
+the step), the input u applied (as received, before noise and limits) and the HIL round trip (s).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controller.base import Reference
+from mavlink_bridge.link import Link
+from sitl import wire
+from sitl.airframe import Airframe
+from sitl.dynamics import GimbalLockError, NonFiniteError, rotation, xi_dot
+from sitl.geodesy import Home
+from sitl.plant import DEFAULT_PHYSICS_RATE, Plant
+from sitl.simulate import DEFAULT_CONTROL_RATE, initial_state
+from sitl.uncertainty import NO_NOISE, PAPER_EQ28, streams
+
+PLANT_SYSID = 1
+PLANT_COMPID = 25  # MAV_COMP_ID_USER1: the simulator, not the autopilot (component 1)
+DEFAULT_PLANT_URL = "udpout:127.0.0.1:4560"
+SAFETY_ARMED = 128
+HEARTBEAT_PERIOD = 1.0  # s of wall time
+MAV_TYPE_TAILSITTER = 19
+
+
+class Stop(Exception):
+    """SIGTERM / SIGINT: leave the loop, write the log, exit 0."""
+
+
+def _stop(signum: int, frame: object) -> None:
+    raise Stop()
+
+
+def period_usec(control_rate: float) -> int:
+    p = 1e6 / control_rate
+    if abs(p - round(p)) > 1e-6:
+        raise ValueError(f"control rate {control_rate:g} Hz: the period must be a whole number of µs")
+    return round(p)
+
+
+@dataclass
+class PlantStats:
+    steps: int = 0  # released control steps flown
+    held_steps: int = 0  # steps answered while on the launcher
+    resent: int = 0  # state messages resent after a timeout (lockstep)
+    late: int = 0  # answers for an older step, ignored (lockstep); steps without an answer (real time)
+    duplicates: int = 0  # second answers for the current step, ignored
+    bad_packets: int = 0
+    release_usec: int | None = None
+    flight_wall_s: float = 0.0
+    diverged: str | None = None
+    rtt: list[float] = field(default_factory=list)
+
+    def summary(self, control_rate: float) -> dict:
+        rtt = np.array(self.rtt) if self.rtt else np.array([np.nan])
+        return {
+            "steps": self.steps,
+            "held_steps": self.held_steps,
+            "resent": self.resent,
+            "late": self.late,
+            "duplicates": self.duplicates,
+            "bad_packets": self.bad_packets,
+            "release_usec": self.release_usec,
+            "flight_wall_s": self.flight_wall_s,
+            "steps_per_s": self.steps / self.flight_wall_s if self.flight_wall_s > 0 else None,
+            "realtime_factor": (self.steps / control_rate) / self.flight_wall_s
+            if self.flight_wall_s > 0 else None,
+            "rtt_median_us": float(np.nanmedian(rtt) * 1e6) if self.rtt else None,
+            "rtt_p99_us": float(np.nanpercentile(rtt, 99) * 1e6) if self.rtt else None,
+            "diverged": self.diverged,
+        }
+
+
+class PlantProcess:
+    """The plant and its end of the HIL link."""
+
+    def __init__(
+        self,
+        airframe: Airframe,
+        launch_state: np.ndarray,
+        url: str = DEFAULT_PLANT_URL,
+        control_rate: float = DEFAULT_CONTROL_RATE,
+        physics_rate: float = DEFAULT_PHYSICS_RATE,
+        seed: int | None = 0,
+        home: Home | None = None,
+        speed: float | None = None,
+        resend_timeout: float = 0.05,
+        max_steps: int | None = None,
+    ) -> None:
+        self.airframe = airframe
+        self.home = home or Home()
+        self.control_rate = control_rate
+        self.dt = 1.0 / control_rate
+        self.period_us = period_usec(control_rate)
+        self.speed = speed
+        self.resend_timeout = resend_timeout
+        self.max_steps = max_steps
+        if seed is None:
+            uncertainty, rng = NO_NOISE, None
+        else:
+            uncertainty, rng = PAPER_EQ28, streams(seed)[1]
+        self.plant = Plant(airframe, np.array(launch_state, dtype=float), physics_rate, uncertainty, rng)
+        self.plant.substeps(self.dt)  # validate the rates now
+        self.launch_state = self.plant.xi.copy()
+        self.link = Link(url, PLANT_SYSID, PLANT_COMPID)
+        self.stats = PlantStats()
+        self.released = False
+        self.u_last = np.zeros(4)
+        self.k = 0  # simulated step index: time_usec = k * period_us
+        self.log_t: list[float] = []
+        self.log_xi: list[np.ndarray] = []
+        self.log_u: list[np.ndarray] = []
+        self._next_hb = 0.0
+
+    # -- messages -------------------------------------------------------------------------
+    def _specific_force(self) -> np.ndarray:
+        xi = self.plant.xi
+        if not self.released:
+            return wire.launcher_specific_force(xi, self.airframe.g)
+        a = xi_dot(xi, self.plant.u_applied, self.airframe)[6:9] + np.array([0.0, 0.0, self.airframe.g])
+        return rotation(float(xi[3]), float(xi[4]), float(xi[5])).T @ a
+
+    def _state_packet(self) -> bytes:
+        h = wire.state_to_hil(self.plant.xi, self.k * self.period_us, self.home, self._specific_force())
+        msg = self.link.mav.hil_state_quaternion_encode(**h.as_kwargs())
+        return msg.pack(self.link.mav)
+
+    def _heartbeat(self, now: float) -> None:
+        if now >= self._next_hb:
+            self._next_hb = now + HEARTBEAT_PERIOD
+            self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_TAILSITTER, 8, 0, 0, 4))
+
+    def _take(self, answers: list, want_usec: int) -> object | None:
+        """The answer for ``want_usec`` among ``answers``; counts late and duplicate ones."""
+        hit = None
+        for m in answers:
+            if m.get_type() != "HIL_ACTUATOR_CONTROLS":
+                continue
+            if m.time_usec == want_usec and hit is None:
+                hit = m
+            elif m.time_usec == want_usec:
+                self.stats.duplicates += 1
+            else:
+                self.stats.late += 1
+        return hit
+
+    def _apply(self, m: object, rtt: float) -> None:
+        """Use the answer ``m`` for the current step: release, or step, or stay held."""
+        u = wire.controls_to_input(m.controls, self.airframe)  # type: ignore[attr-defined]
+        armed = bool(m.mode & SAFETY_ARMED)  # type: ignore[attr-defined]
+        if not self.released and armed:
+            self.released = True
+            self.stats.release_usec = self.k * self.period_us
+            self._flight_start = time.perf_counter()
+            print(f"tailsitter sitl: released from the launcher at time_usec {self.stats.release_usec}",
+                  file=sys.stderr, flush=True)
+        if self.released:
+            if not armed:
+                u = np.zeros(4)
+            self.log_t.append(self.stats.steps * self.dt)
+            self.log_xi.append(self.plant.xi.copy())
+            self.log_u.append(u)
+            self.stats.rtt.append(rtt)
+            try:
+                self.plant.step(u, self.dt)
+            except (NonFiniteError, GimbalLockError) as exc:
+                self.stats.diverged = f"t = {self.stats.steps * self.dt:.3f} s: {exc}"
+                raise
+            self.stats.steps += 1
+            self.stats.flight_wall_s = time.perf_counter() - self._flight_start
+        else:
+            self.stats.held_steps += 1
+        self.u_last = u
+        self.k += 1
+
+    # -- loops ----------------------------------------------------------------------------
+    def run(self) -> None:
+        if self.speed is None:
+            self._run_lockstep()
+        else:
+            self._run_realtime()
+
+    def _done(self) -> bool:
+        return self.max_steps is not None and self.stats.steps >= self.max_steps
+
+    def _run_lockstep(self) -> None:
+        import select
+
+        sock = self.link.sock
+        wall0 = time.perf_counter()
+        while not self._done():
+            want = self.k * self.period_us
+            pkt = self._state_packet()
+            t_send = time.perf_counter()
+            self.link.send_bytes(pkt)
+            deadline = t_send + self.resend_timeout
+            hit = None
+            while hit is None:
+                now = time.perf_counter()
+                self._heartbeat(now)
+                if now >= deadline:
+                    self.link.send_bytes(pkt)
+                    self.stats.resent += 1
+                    deadline = now + self.resend_timeout
+                r, _, _ = select.select([sock], [], [], max(0.0, deadline - now))
+                if r:
+                    hit = self._take(self.link.recv(), want)
+            self.stats.bad_packets = self.link.bad_packets
+            self._apply(hit, time.perf_counter() - t_send)
+            if not self.released:  # on the launcher: pace by the wall clock
+                lag = wall0 + self.k * self.dt - time.perf_counter()
+                if lag > 0:
+                    time.sleep(lag)
+            else:
+                wall0 = time.perf_counter() - self.k * self.dt
+
+    def _run_realtime(self) -> None:
+        import select
+
+        sock = self.link.sock
+        period = self.dt / float(self.speed)  # type: ignore[arg-type]
+        next_tick = time.perf_counter()
+        while not self._done():
+            want = self.k * self.period_us
+            t_send = time.perf_counter()
+            self.link.send_bytes(self._state_packet())
+            next_tick += period
+            hit = None
+            while True:
+                now = time.perf_counter()
+                self._heartbeat(now)
+                if now >= next_tick:
+                    break
+                r, _, _ = select.select([sock], [], [], next_tick - now)
+                if r:
+                    got = self._take(self.link.recv(), want)
+                    if got is not None and hit is None:
+                        hit = got
+                        rtt = time.perf_counter() - t_send
+            self.stats.bad_packets = self.link.bad_packets
+            if hit is None:
+                self.stats.late += 1
+                if not self.released:
+                    self.stats.held_steps += 1
+                    self.k += 1
+                    continue
+                self._apply_held(t_send)
+            else:
+                self._apply(hit, rtt)
+            if time.perf_counter() > next_tick + 1.0:  # fell far behind (e.g. suspended): resync
+                next_tick = time.perf_counter()
+
+    def _apply_held(self, t_send: float) -> None:
+        class _Held:
+            controls = wire.input_to_controls(self.u_last, self.airframe)
+            mode = SAFETY_ARMED
+
+        self._apply(_Held(), float("nan"))
+
+    # -- output ---------------------------------------------------------------------------
+    def write_log(self, path: Path) -> None:
+        summary = self.stats.summary(self.control_rate)
+        np.savez(
+            path,
+            t=np.array(self.log_t),
+            xi=np.array(self.log_xi).reshape(-1, 12),
+            u=np.array(self.log_u).reshape(-1, 4),
+            rtt=np.array(self.stats.rtt),
+            launch_state=self.launch_state,
+            summary=json.dumps(summary),
+        )
+
+
+def launch_state_for(reference: Reference, airframe: Airframe, seed: int | None) -> np.ndarray:
+    """The default launch state: the start of the reference, Xi[sigma_d(0)], with the eq (28) bias."""
+    return initial_state(reference, airframe, seed)
+
+
+def run_plant(proc: PlantProcess, log: Path | None, stats_json: bool = False) -> int:
+    """Run until SIGINT/SIGTERM (or ``max_steps``); write the log; 0 on a clean stop."""
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    code = 0
+    try:
+        proc.run()
+    except (Stop, KeyboardInterrupt):
+        pass
+    except (NonFiniteError, GimbalLockError) as exc:
+        print(f"tailsitter sitl: flight diverged: {exc}", file=sys.stderr, flush=True)
+        code = 1
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if log is not None:
+            proc.write_log(log)
+        summary = proc.stats.summary(proc.control_rate)
+        if stats_json:
+            print(json.dumps(summary), flush=True)
+        proc.link.close()
+    return code

@@ -1,0 +1,109 @@
+"""sitl/wire.py: the paper frame <-> MAVLink conversions, and their framing by pymavlink."""
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from controller.flat import flat_state
+from missions.paths import get_path
+from sitl import wire
+from sitl.airframe import load_airframe
+from sitl.dynamics import rotation
+from sitl.geodesy import Home
+
+HOME = Home()
+AF = load_airframe()
+
+
+def frame(h: wire.HilState):
+    """Pack into a real MAVLink 2 frame and parse it back, as the wire does."""
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=25)
+    buf = mav.hil_state_quaternion_encode(**h.as_kwargs()).pack(mav)
+    assert len(buf) <= 76 and buf[0] == 0xFD  # MAVLink 2
+    msg = mavlink.MAVLink(None).parse_buffer(buf)[0]
+    assert msg.get_type() == "HIL_STATE_QUATERNION"
+    return msg
+
+
+def test_heading_east_level_quaternion():
+    q = wire.attitude_quaternion(0.0, 0.0, 0.0)
+    assert q == pytest.approx((math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)))
+
+
+def test_quaternion_maps_frd_into_ned():
+    psi, phi, theta = 0.4, -0.3, -1.2
+    r_ned_frd = wire.quaternion_to_rotation(wire.attitude_quaternion(psi, phi, theta))
+    nose_world = rotation(psi, phi, theta) @ [1.0, 0.0, 0.0]  # ENU
+    assert r_ned_frd @ [1.0, 0.0, 0.0] == pytest.approx([nose_world[1], nose_world[0], -nose_world[2]])
+    left_world = rotation(psi, phi, theta) @ [0.0, 1.0, 0.0]
+    assert r_ned_frd @ [0.0, -1.0, 0.0] == pytest.approx([left_world[1], left_world[0], -left_world[2]])
+
+
+def test_hover_pitch_is_nose_up():
+    # theta = -90 deg (thrust axis up): MAVLink pitch +90 deg.
+    w, x, y, z = wire.attitude_quaternion(0.0, 0.0, -math.pi / 2)
+    pitch = math.asin(2 * (w * y - z * x))
+    assert pitch == pytest.approx(math.pi / 2, abs=1e-6)
+
+
+@pytest.mark.parametrize("t", [0.0, 2.5, 7.0, 9.9])
+def test_state_round_trip_through_a_real_frame(t):
+    xi = flat_state(get_path("ascending-turn").sigma(t), AF)
+    xi[9:12] += [0.1, -0.2, 0.3]
+    msg = frame(wire.state_to_hil(xi, 4000, HOME, np.array([1.0, 2.0, -9.0])))
+    back = wire.hil_to_state(msg, HOME, psi_hint=float(xi[3]))
+    assert back[0:3] == pytest.approx(xi[0:3], abs=0.01)  # degE7 ~ 1.1 cm, alt mm
+    assert back[3:6] == pytest.approx(xi[3:6], abs=1e-6)  # float32 quaternion
+    assert back[6:9] == pytest.approx(xi[6:9], abs=0.005)  # cm/s
+    assert back[9:12] == pytest.approx(xi[9:12], abs=1e-6)
+    assert msg.time_usec == 4000
+    assert wire.specific_force_from_hil(msg) == pytest.approx([1.0, 2.0, -9.0], abs=0.01)
+
+
+def test_axes_ned_and_frd():
+    xi = np.zeros(12)
+    xi[0:3] = [10.0, 20.0, 5.0]  # 10 m east, 20 m north, 5 m up
+    xi[6:9] = [1.0, 2.0, 3.0]
+    xi[9:12] = [0.1, 0.2, 0.3]
+    h = wire.state_to_hil(xi, 0, HOME)
+    assert (h.vx, h.vy, h.vz) == (200, 100, -300)  # north, east, down in cm/s
+    assert (h.rollspeed, h.pitchspeed, h.yawspeed) == pytest.approx((0.1, -0.2, -0.3))
+    assert h.alt == round((HOME.alt + 5.0) * 1000)
+    assert h.lat > HOME.lat * 1e7 and h.lon > HOME.lon * 1e7
+    assert h.true_airspeed == h.ind_airspeed == round(100 * math.sqrt(14))
+
+
+def test_heading_unwraps_past_half_a_turn():
+    xi = np.zeros(12)
+    xi[3] = math.pi + 0.2  # a left turn past south... the wire carries it modulo 2 pi
+    h = wire.state_to_hil(xi, 0, HOME)
+    assert wire.hil_to_state(h, HOME, psi_hint=math.pi)[3] == pytest.approx(math.pi + 0.2)
+    assert wire.hil_to_state(h, HOME, psi_hint=-math.pi)[3] == pytest.approx(-math.pi + 0.2)
+
+
+def test_launcher_accelerometer_reads_minus_one_g_down():
+    xi = np.zeros(12)
+    f = wire.launcher_specific_force(xi, 9.80665)
+    h = wire.state_to_hil(xi, 0, HOME, f)
+    assert (h.xacc, h.yacc, h.zacc) == (0, 0, -1000)
+
+
+def test_controls_round_trip_and_beyond_one():
+    u = np.array([12.0, -50.0, 0.3, -0.9])  # -50 N and -0.9 rad are beyond the ux5 scales
+    c = wire.input_to_controls(u, AF)
+    assert len(c) == 16 and c[0] == pytest.approx(12 / 40) and c[1] == pytest.approx(-1.25)
+    mav = mavlink.MAVLink(None)
+    buf = mav.hil_actuator_controls_encode(4000, c, 129, 1).pack(mav)
+    msg = mavlink.MAVLink(None).parse_buffer(buf)[0]
+    assert wire.controls_to_input(msg.controls, AF) == pytest.approx(u, rel=1e-6)
+    assert msg.flags == 1 and msg.mode & 128
+
+
+def test_reference_setpoint_ned():
+    s = get_path("ascending-turn").sigma(0.0)
+    sp = wire.reference_to_ned(s)
+    assert (sp["x"], sp["y"], sp["z"]) == pytest.approx((-50.0, 0.0, 0.0))  # y = -R: 50 m south
+    assert sp["vy"] == pytest.approx(50 * math.pi / 10)  # heading east
+    assert sp["yaw"] == pytest.approx(math.pi / 2)  # psi = 0 (east) is MAVLink yaw 90 deg

@@ -1,0 +1,97 @@
+"""``tailsitter launch``: a scripted flight end to end over MAVLink, clean stops, clear errors."""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import time
+
+import pytest
+
+from mavlink_bridge.testing import free_udp_ports, tailsitter
+
+
+def _ports() -> list[str]:
+    hil, gcs, api = free_udp_ports(3)
+    return ["--hil-port", str(hil), "--gcs-url", f"udpout:127.0.0.1:{gcs}",
+            "--api-url", f"udpout:127.0.0.1:{api}"]
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_scripted_launch_flies_and_summarises(tmp_path):
+    argv = tailsitter("launch", "--duration", "1", "--json", "--log-dir", str(tmp_path), *_ports())
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["status"] == "ok" and s["mode"] == "lockstep" and s["steps"] == 250
+    assert set(s["mse"]) == {"p", "v", "q", "omega"}
+    assert s["plant"]["steps_per_s"] > 0 and s["plant"]["rtt_p99_us"] > 0
+    assert s["controller"]["complete"] and s["controller"]["mission"]["uploads"] == 1
+    assert (tmp_path / "plant.npz").exists() and (tmp_path / "mission.waypoints").exists()
+
+
+def test_human_summary(tmp_path):
+    r = subprocess.run(tailsitter("launch", "--duration", "0.5", "--no-noise", "--log-dir", str(tmp_path),
+                                  *_ports()), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"MSE  p=\S+  v=\S+  q=\S+  omega=\S+", r.stdout)
+    assert "steps/s" in r.stdout and "resent" in r.stdout and str(tmp_path) in r.stdout
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--rate", "300"], "whole number of µs"),
+    (["--gcs-url", "tcp:1.2.3.4"], "udpin:HOST:PORT"),
+    (["--path", "loop-the-loop"], "invalid choice"),
+    (["--hil-port", "70000"], "out of range"),
+])
+def test_usage_errors(argv, message):
+    r = subprocess.run(tailsitter("launch", *argv), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def _start_interactive(tmp_path):
+    p = subprocess.Popen(tailsitter("launch", "--interactive", "--log-dir", str(tmp_path), *_ports()),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = p.stdout.readline()
+    m = re.search(r"plant \(pid (\d+)\) and controller \(pid (\d+)\)", line)
+    assert m, line + p.stderr.read()
+    return p, int(m.group(1)), int(m.group(2))
+
+
+def test_ctrl_c_stops_both_without_orphans(tmp_path):
+    p, plant, ctrl = _start_interactive(tmp_path)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    assert _gone(plant) and _gone(ctrl)
+    assert "flight: 0 control steps" in out  # never released: nobody armed it
+    assert (tmp_path / "plant.npz").exists()
+
+
+def test_a_crashed_controller_stops_the_plant(tmp_path):
+    p, plant, ctrl = _start_interactive(tmp_path)
+    time.sleep(1.0)
+    os.kill(ctrl, signal.SIGKILL)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 1
+    assert "controller process exited with code -9" in err
+    assert _gone(plant)
+
+
+def test_standalone_processes_reject_bad_input():
+    r = subprocess.run(tailsitter("sitl", "--url", "udpout:127.0.0.1:0"), capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "out of range" in r.stderr
+    r = subprocess.run(tailsitter("controller", "--controller", "pid"), capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "invalid choice" in r.stderr

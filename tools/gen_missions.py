@@ -1,0 +1,110 @@
+"""Generate the shipped missions (missions/files/) from the paper's analytic paths (missions/paths.py).
+
+Each path of appendix A is sampled every ``SAMPLE_DT`` = 1 s over [0, T]: one MAV_CMD_NAV_WAYPOINT
+(frame GLOBAL_RELATIVE_ALT, yaw param4 = the path's psi) per sample, preceded by a
+MAV_CMD_DO_CHANGE_SPEED whose speed is the straight-line distance from the previous waypoint over
+``SAMPLE_DT``, so that the mission's time allocation (leg length / speed, docs/missions.md) puts
+each waypoint at its sample time. Positions are those the file holds (degE7, float32 altitude), so
+the speeds are computed from the rounded points. Home is PX4's default SITL home; the paper's origin
+is home, at home altitude.
+
+    python tools/gen_missions.py            # write missions/files/*.plan, *.waypoints
+    python tools/gen_missions.py --check    # exit 1 if the checked-in files differ
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from missions.items import (  # noqa: E402
+    MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_NAV_WAYPOINT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    MAV_FRAME_MISSION,
+    MissionItem,
+)
+from missions.paths import PATHS  # noqa: E402
+from missions.plan_io import Mission, f32, plan_dict, waypoints_text  # noqa: E402
+from missions.reference import enu_to_latlon_e7, item_position, psi_to_yaw_deg  # noqa: E402
+from sitl.geodesy import Home  # noqa: E402
+
+OUT_DIR = ROOT / "missions" / "files"
+SAMPLE_DT = 1.0  # s between waypoints
+HOME = Home()
+
+
+def path_mission(name: str, home: Home = HOME, dt: float = SAMPLE_DT) -> Mission:
+    """The mission flying path ``name`` of missions/paths.py (see the module docstring)."""
+    path = PATHS[name]
+    n = int(round(path.duration / dt))
+    items: list[MissionItem] = []
+    prev = None
+    speed = None
+    first_speed = None
+    for k in range(n + 1):
+        s = path.sigma(k * dt)
+        lat, lon, z = enu_to_latlon_e7(s.p[0], home)
+        wp = MissionItem(seq=0, frame=MAV_FRAME_GLOBAL_RELATIVE_ALT, command=MAV_CMD_NAV_WAYPOINT,
+                         param1=0.0, param2=0.0, param3=0.0, param4=f32(psi_to_yaw_deg(float(s.psi[0]))),
+                         x=lat, y=lon, z=f32(z))
+        here = item_position(wp, home)
+        if prev is not None:
+            leg_speed = f32(float(np.linalg.norm(here - prev)) / dt)
+            if leg_speed != speed:
+                items.append(MissionItem(seq=len(items), frame=MAV_FRAME_MISSION,
+                                         command=MAV_CMD_DO_CHANGE_SPEED, param1=1.0, param2=leg_speed,
+                                         param3=-1.0, param4=0.0))
+                speed = leg_speed
+                first_speed = first_speed or leg_speed
+        items.append(MissionItem(**{**wp.as_dict(), "seq": len(items)}))
+        prev = here
+    comment = (f"{name}: appendix A path sampled every {dt:g} s (tools/gen_missions.py from "
+               "missions/paths.py)")
+    return Mission(home, items, cruise_speed=first_speed, hover_speed=5.0, comments=[comment])
+
+
+def render(name: str) -> dict[str, str]:
+    """File name -> text of the two files of one path."""
+    import json
+
+    m = path_mission(name)
+    return {f"{name}.plan": json.dumps(plan_dict(m), indent=4) + "\n",
+            f"{name}.waypoints": waypoints_text(m)}
+
+
+def all_files() -> dict[str, str]:
+    out: dict[str, str] = {}
+    for name in PATHS:
+        out.update(render(name))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="compare with the checked-in files, write nothing")
+    ap.add_argument("--out", type=Path, default=OUT_DIR, help=f"output folder (default {OUT_DIR})")
+    args = ap.parse_args(argv)
+    files = all_files()
+    if args.check:
+        stale = [f for f, text in files.items()
+                 if not (args.out / f).exists() or (args.out / f).read_text() != text]
+        for f in stale:
+            print(f"out of date: {args.out / f}", file=sys.stderr)
+        return 1 if stale else 0
+    args.out.mkdir(parents=True, exist_ok=True)
+    for f, text in files.items():
+        (args.out / f).write_text(text)
+        print(f"wrote {args.out / f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

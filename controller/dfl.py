@@ -50,6 +50,31 @@ _A = slice(9, 12)  # p''
 _J = slice(12, 15)  # p'''
 
 
+def small_inverse(M: np.ndarray, what: str) -> np.ndarray:
+    """Inverse of a 1x1, 2x2 or 3x3 matrix in closed form; SingularFlatMapError if singular."""
+    n = M.shape[0]
+    scale = float(np.abs(M).max())
+    if n == 1:
+        d = float(M[0, 0])
+        if not abs(d) > 1e-12 * max(scale, 1e-300) or d == 0.0:
+            raise SingularFlatMapError(f"{what} is singular here")
+        return np.array([[1.0 / d]])
+    if n == 2:
+        a, b, c, d = M.ravel().tolist()
+        det = a * d - b * c
+        if not abs(det) > 1e-12 * scale * scale:
+            raise SingularFlatMapError(f"{what} is singular here (det = {det:.3g})")
+        return np.array([[d, -b], [-c, a]]) / det
+    a, b, c, d, e, f, g, h, i = M.ravel().tolist()
+    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A + b * B + c * C
+    if not abs(det) > 1e-12 * scale**3:
+        raise SingularFlatMapError(f"{what} is singular here (det = {det:.3g})")
+    return np.array([[A, -(b * i - c * h), b * f - c * e],
+                     [B, a * i - c * g, -(a * f - c * d)],
+                     [C, -(a * h - b * g), a * e - b * d]]) / det
+
+
 class _Inverse:
     """Which unknowns are explicit, which are the proxy, and how gamma moves (one per DFL)."""
 
@@ -68,6 +93,13 @@ class _Inverse:
         self.unknown_idx = self.expl_idx + self.lam_idx  # the non-trivial part of zeta
         known = set(self.unknown_idx)
         self.rest_idx = [i for i in range(15) if i not in known]  # state-driven and gamma entries
+        # Index blocks of the 4 x 15 Jacobian, built once (np.ix_ is slow on the hot path).
+        self.ix_expl = np.ix_(self.expl_rows, self.expl_idx)
+        self.ix_expl_lam = np.ix_(self.expl_rows, self.lam_idx)
+        self.ix_expl_rest = np.ix_(self.expl_rows, self.rest_idx)
+        self.ix_k_expl = np.ix_(self.k_rows, self.expl_idx)
+        self.ix_k_lam = np.ix_(self.k_rows, self.lam_idx)
+        self.ix_k_rest = np.ix_(self.k_rows, self.rest_idx)
 
     def gamma_rate(self, gamma: np.ndarray, nu: np.ndarray) -> np.ndarray:
         if self.name == "psi":
@@ -164,29 +196,30 @@ class DFL:
         w[idx] = sol.x
         self.internals = {"nim_nfev": float(sol.nfev), "nim_residual": float(np.abs(r).max())}
 
-    def _solve_rim(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Fill zeta' = k'(xi, gamma, lambda) (eq 18); return k'' (eq 19), d_lambda k'', and J."""
+    def _solve_rim(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Fill zeta' = k'(xi, gamma, lambda) (eq 18).
+
+        Returns k'' (eq 19), d_lambda k'', the Jacobian J of the equations at the solution and
+        the inverse of their zeta' block."""
         inv = self.inv
         w[inv.lam_idx] = self.lam
         G, J = self._equations(w)
-        # The explicit equations are affine in zeta': one linear solve is exact.
-        Fa = J[np.ix_(inv.expl_rows, inv.expl_idx)]
-        try:
-            delta = np.linalg.solve(Fa, -G[inv.expl_rows])
-        except np.linalg.LinAlgError:
-            raise SingularFlatMapError(f"{self.name}: explicit inverse k' is singular here") from None
+        # The explicit equations are affine in zeta' with a block Fa that does not depend on
+        # zeta': one linear solve is exact.
+        Fa_inv = small_inverse(J[inv.ix_expl], f"{self.name}: explicit inverse k'")
+        delta = -(Fa_inv @ G[inv.expl_rows])
         w[inv.expl_idx] += delta
-        # The Jacobian's state columns depend on zeta': evaluate everything at the solution.
+        # The Jacobian's state columns do depend on zeta': evaluate them at the solution.
         G, J = self._equations(w)
         k2 = G[inv.k_rows]
-        Ka = J[np.ix_(inv.k_rows, inv.expl_idx)]
+        Ka = J[inv.ix_k_expl]
         # d zeta'/d lambda from the explicit equations, then the total d k''/d lambda.
-        dz_dlam = -np.linalg.solve(Fa, J[np.ix_(inv.expl_rows, inv.lam_idx)])
-        dk_dlam = J[np.ix_(inv.k_rows, inv.lam_idx)] + Ka @ dz_dlam
-        return k2, dk_dlam, J
+        dk_dlam = J[inv.ix_k_lam] - Ka @ (Fa_inv @ J[inv.ix_expl_lam])
+        return k2, dk_dlam, J, Fa_inv
 
     def _advance_lambda(self, xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: np.ndarray,
-                        k2: np.ndarray, dk_dlam: np.ndarray, J: np.ndarray) -> None:
+                        k2: np.ndarray, dk_dlam: np.ndarray, J: np.ndarray,
+                        Fa_inv: np.ndarray) -> None:
         """Eq (21) over one hold interval."""
         inv = self.inv
         xidot = xi_dot(xi, u, self.af)
@@ -195,14 +228,13 @@ class DFL:
         wdot[3:6] = w[6:9]
         wdot[6:9] = euler_accels(xi[4], xi[5], tuple(w[6:9].tolist()), xi[9:12], xidot[9:12])
         wdot[inv.gamma_idx] = inv.gamma_rate(self.gamma, nu)
-        rest = inv.rest_idx
-        # d/dt of zeta' with lambda held (implicit differentiation of the explicit equations).
-        Fa = J[np.ix_(inv.expl_rows, inv.expl_idx)]
-        dzeta = -np.linalg.solve(Fa, J[np.ix_(inv.expl_rows, rest)] @ wdot[rest])
-        k2_dot = (J[np.ix_(inv.k_rows, rest)] @ wdot[rest]
-                  + J[np.ix_(inv.k_rows, inv.expl_idx)] @ dzeta)
+        wrest = wdot[inv.rest_idx]
+        # d/dt of zeta' with lambda held (implicit differentiation of the explicit equations),
+        # then the total d/dt of k'' with lambda held: d_xi k'' xi' + d_gamma k'' gamma'.
+        dzeta = -(Fa_inv @ (J[inv.ix_expl_rest] @ wrest))
+        k2_dot = J[inv.ix_k_rest] @ wrest + J[inv.ix_k_expl] @ dzeta
         step = self.newton_factor * k2 + self.dt * k2_dot
-        self.lam = self.lam - np.linalg.solve(dk_dlam, step)
+        self.lam = self.lam - small_inverse(dk_dlam, f"{self.name}: d k''/d lambda") @ step
         self.internals = {
             **{f"lambda{i}": float(v) for i, v in enumerate(self.lam)},
             **{f"k2_{i}": float(v) for i, v in enumerate(k2)},
@@ -215,7 +247,7 @@ class DFL:
         if self.method == "nim":
             self._solve_nim(w)
         else:
-            k2, dk_dlam, J = self._solve_rim(w)
+            k2, dk_dlam, J, Fa_inv = self._solve_rim(w)
         ref = self.reference.sigma(t)
         chi = np.vstack([xi[0:3], w[0:3], w[_A], w[_J]])  # (4, 3): p, p', p'', p'''
         err = chi - ref.p[0:4]
@@ -225,6 +257,6 @@ class DFL:
         p = np.vstack([chi, nu[None, :]])
         u = flat_input(FlatOutput(p, np.array([xi[3], w[6], nu_psi])), self.af)
         if self.method == "rim":
-            self._advance_lambda(xi, u, w, nu, k2, dk_dlam, J)
+            self._advance_lambda(xi, u, w, nu, k2, dk_dlam, J, Fa_inv)
         self.gamma = self.inv.advance_gamma(self.gamma, nu, self.dt)
         return u

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,12 +84,14 @@ def simulate(
     control_rate: float = DEFAULT_CONTROL_RATE,
     physics_rate: float = DEFAULT_PHYSICS_RATE,
     reference_airframe: Airframe | None = None,
+    on_step: Callable[[float, np.ndarray, np.ndarray, np.ndarray], None] | None = None,
 ) -> SimResult:
     """Fly ``reference`` with ``controller`` for ``duration`` s.
 
     ``seed`` None flies noise-free from the exact initial state; an integer draws the eq (28)
     initial bias and input perturbation from that seed. The reference state xi_d is computed with
-    ``reference_airframe`` (the controller's model; default: the plant's).
+    ``reference_airframe`` (the controller's model; default: the plant's). ``on_step(t, xi, xi_d,
+    u)``, if given, is called once per control step before the plant steps (e.g. a flight log).
     """
     if not duration > 0:
         raise ValueError(f"duration must be positive, got {duration}")
@@ -118,6 +121,8 @@ def simulate(
             xids[k] = flat_state(reference.sigma(t), ref_af)
             ts[k], xis[k], us[k] = t, xi, u
             rows = k + 1
+            if on_step is not None:
+                on_step(t, xi, xids[k], u)
             plant.step(u, dt)
         except (NonFiniteError, GimbalLockError, SingularFlatMapError, OverflowError,
                 np.linalg.LinAlgError) as exc:

@@ -42,12 +42,11 @@ def test_discrete_gains_are_stable_where_the_continuous_ones_are_not():
         control.lqr(A, B, 1e3 * np.eye(4), np.eye(1))[0]).ravel(), rtol=2e-3)
 
 
-@pytest.mark.parametrize("inverse", ["psi", "theta"])
-@pytest.mark.parametrize("path", ["ascending-turn", "acrobatic-turn", "take-off"])
+@pytest.mark.parametrize(("inverse", "path"), [("psi", "ascending-turn"), ("psi", "acrobatic-turn"),
+                                               ("theta", "ascending-turn"), ("theta", "take-off"),
+                                               ("theta", "landing")])
 def test_nim_and_rim_recover_the_flat_jet(inverse, path):
     """On the reference, both inverses return the true (p'', p''') of sigma_d(t)."""
-    if (inverse == "psi" and path == "take-off") or (inverse == "theta" and path == "acrobatic-turn"):
-        pytest.skip("singular pair (table III)")
     ref = get_path(path)
     nim, rim = (DFL(ref, AF, 250, inverse, m) for m in ("nim", "rim"))
     for t in np.linspace(0.5, 9.5, 7):

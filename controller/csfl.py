@@ -26,7 +26,10 @@ position (K_p0 = 1 s⁻², K_p1 = 2 s⁻¹), T_q = 0.1 s for attitude (K_q0 = 10
 
 **Discrete operation.** The controller is static (no internal state); it is called at the control
 rate and its input is held until the next call. At 250 Hz the attitude poles sit at
-z = exp(-dt / T_q) ≈ 0.96, well inside the unit circle.
+z = exp(-dt / T_q) ≈ 0.96, well inside the unit circle. Noise-free from Xi[sigma_d(0)] the bare
+law tracks the four paths within 6.1 mm and 0.010 deg (the zero-order hold is the only
+disturbance); ``make_controller`` by default wraps it in ``controller.base.HoldCompensation``,
+which brings that to <= 1e-5 m and 2e-5 deg (tests/test_csfl.py).
 
 **Singular points, handled without NaN** (each is counted in ``self.saturations``):
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.registry import CONTROLLER_NAMES
+from controller.registry import CONTROLLER_NAMES, allocation_error
 from mavlink_bridge.link import LinkError, parse_url
 from mavlink_bridge.missionfile import path_items, read_wpl, write_wpl
 from missions.items import MissionError
@@ -247,7 +247,8 @@ def _print_summary(s: dict) -> None:
         print(f"loop: {pl['steps_per_s']:.0f} steps/s ({pl['realtime_factor']:.1f}x real time), "
               f"HIL round trip median {pl['rtt_median_us']:.0f} µs, p99 {pl['rtt_p99_us']:.0f} µs")
     c = (s.get("controller") or {}).get("hil", {})
-    print(f"link: resent {pl['resent']}, late {pl['late']}, duplicate answers {pl['duplicates']}, "
+    print(f"link: resent {pl['resent']}, late answers {pl['late']}, steps past their tick {pl['missed']}, "
+          f"duplicate answers {pl['duplicates']}, "
           f"duplicate states re-answered {c.get('duplicates', 0)}, stale states {c.get('stale', 0)}, "
           f"malformed {pl['bad_packets']}")
     print(f"log: {s['log']}")
@@ -261,6 +262,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
     _check_rate(args.rate)
     if not 0 < args.hil_port < 65536:
         raise UsageError(f"--hil-port {args.hil_port} is out of range 1..65535")
+    if args.mission is None:
+        why = allocation_error(args.controller, args.path or DEFAULT_PATH)
+        if why is not None:
+            raise UsageError(why.split(";")[0])
     ref = _reference(args, af)
     duration = args.duration or float(getattr(ref, "duration", 10.0))
     realtime = args.realtime if args.realtime is not None else (1.0 if args.interactive else None)
@@ -294,11 +299,17 @@ def cmd_launch(args: argparse.Namespace) -> int:
     gcs = None
     if not args.interactive:  # the scripted GCS listens where the API stream goes
         api = parse_url(args.api_url)
-        gcs = GroundStation(f"udpin:{api.host}:{api.port}")
+        try:
+            gcs = GroundStation(f"udpin:{api.host}:{api.port}")
+        except OSError as exc:
+            raise UsageError(f"cannot listen on the API port {api.host}:{api.port} for the scripted "
+                             f"flight ({exc}); is a ground station on it? pick another --api-url") from None
     procs: dict[str, subprocess.Popen] = {}
     status, code = "ok", 0
     interrupted = False
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops cleanly, as Ctrl-C
+    # Ctrl-C and SIGTERM stop cleanly (even when started in the background, where SIGINT is ignored).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         procs["controller"] = _spawn(ctrl_argv, errs["controller"])
         procs["plant"] = _spawn(plant_argv, errs["plant"])
@@ -341,17 +352,22 @@ def cmd_launch(args: argparse.Namespace) -> int:
     except GcsError as exc:
         status, code = f"ground station: {exc}", 1
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the cleanup short
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         _stop_all(list(procs.values()))
         if gcs is not None:
             gcs.close()
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
     for name in ("plant", "controller"):  # a child that failed on its own says why
         p = procs.get(name)
         if p is not None and p.returncode not in (0, -signal.SIGTERM, -signal.SIGINT) and code == 0:
             status, code = f"the {name} process exited with code {p.returncode}: {_tail(errs[name])}", 1
     log = log_dir / "plant.npz"
     if not log.exists():
+        if interrupted and code == 0:
+            print(f"tailsitter launch: stopped before the plant was up; nothing flown (see {log_dir})")
+            return 0
         print(f"tailsitter launch: {status}; no flight log (see {log_dir})", file=sys.stderr)
         return code or 1
     ctrl_stats = None

@@ -32,6 +32,7 @@ class HilStats:
     duplicates: int = 0  # repeated states answered again from the cache
     stale: int = 0  # states older than the last one answered, ignored
     controller_errors: int = 0
+    plant_restarts: int = 0
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -53,14 +54,16 @@ class HilService:
         usec = msg.time_usec  # type: ignore[attr-defined]
         self.stats.states += 1
         self.last_wall = now
+        if usec == 0 and self.last_usec:  # a new plant process (its clock starts at 0)
+            self.stats.plant_restarts += 1
+            self.last_usec, self.last_answer, self._psi_hint = None, None, None
+            ap.plant_restarted()
         if self.last_usec is not None and usec <= self.last_usec:
             if usec == self.last_usec and self.last_answer is not None:
                 self.stats.duplicates += 1
                 ap.hil_link.send_bytes(self.last_answer)
             else:
                 self.stats.stale += 1
-            return
-        if usec < (self.last_usec or 0):
             return
         if self._psi_hint is None:
             self._psi_hint = ap.psi_hint()

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from controller.registry import CONTROLLER_NAMES, make_controller
+from controller.registry import CONTROLLER_NAMES, allocation_error, make_controller
 from mavlink_bridge.command import CommandService
 from mavlink_bridge.heartbeat import MODE_HOLD, MODE_MISSION, HeartbeatService
 from mavlink_bridge.hil import HilService
@@ -214,6 +214,11 @@ class Autopilot:
             return "no plant state on the HIL link"
         if self.flight is None and self.reference() is None:
             return "no mission to fly (upload one first)"
+        path = self.path_name()
+        if self.flight is None and path is not None:
+            why = allocation_error(self.controller_name, path)
+            if why is not None:  # table III: the controller's inverse is singular on this path
+                return why.split(";")[0]
         return None
 
     def set_armed(self, armed: bool) -> None:
@@ -240,6 +245,16 @@ class Autopilot:
         self.mode = mode
         self.statustext(mavlink.MAV_SEVERITY_INFO, f"Mode {mode.capitalize()}")
         return True
+
+    def plant_restarted(self) -> None:
+        """The plant process was restarted: back on the launcher, disarmed, mission not started."""
+        was_flying = self.flight is not None
+        self.flight = None
+        self.armed = False
+        self.mode = MODE_HOLD
+        self.statustext(mavlink.MAV_SEVERITY_WARNING, "Plant restarted: on the launcher, disarmed"
+                        + (" (flight ended)" if was_flying else ""))
+        self.send_mission_current()
 
     def mission_changed(self) -> None:
         self._ref_cache = None
@@ -377,7 +392,12 @@ class Autopilot:
                 else:
                     link = by_fd[sock.fileno()]
                     for msg in link.recv():
-                        self.dispatch(link, msg, now)
+                        try:
+                            self.dispatch(link, msg, now)
+                        except Exception as exc:  # noqa: BLE001 - bad input must not stop the autopilot
+                            self.stats["handler_errors"] = self.stats.get("handler_errors", 0) + 1
+                            self.statustext(mavlink.MAV_SEVERITY_ERROR,
+                                            f"{msg.get_type()} ignored: {type(exc).__name__}: {exc}"[:200])
 
     def summary(self) -> dict:
         f = self.flight

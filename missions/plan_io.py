@@ -34,6 +34,8 @@ from missions.items import (
 from sitl.geodesy import Home
 
 WPL_HEADER = "QGC WPL 110"
+# NAV commands whose params 5-7 are a position (waypoint, loiters, RTL-free land/take-off, ...)
+POSITION_COMMANDS = (16, 17, 18, 19, 21, 22, 31, 82, 84, 85)
 PLAN_FIRMWARE_PX4 = 12
 PLAN_VEHICLE_TYPE = 19  # MAV_TYPE 19: two-rotor tailsitter VTOL
 
@@ -177,6 +179,9 @@ def read_plan(path: str | Path) -> Mission:
         command = _int(f"{where}.command", it["command"])
         if not isinstance(it["autoContinue"], bool):
             raise MissionFileError(f"{where}.autoContinue must be true or false")
+        if command in POSITION_COMMANDS and any(math.isnan(v) for v in vals[4:]):
+            raise MissionFileError(f"{where}: command {command} is a position but params[4..6] (lat, lon, "
+                                   "alt) hold null")
         a, b, z = (0.0 if math.isnan(v) else v for v in vals[4:])
         try:
             x, y = _xy_in(frame, a, b)
@@ -295,6 +300,48 @@ def read_waypoints(path: str | Path) -> Mission:
                 from None
     comments = [line.strip()[1:].strip() for line in text.splitlines() if line.strip().startswith("#")]
     return Mission(home, items, comments=comments)
+
+
+def mission_from_path(name: str, home: Home | None = None, dt: float = 1.0) -> Mission:
+    """A paper path of missions/paths.py as a mission (what missions/files/ ships, docs/missions.md).
+
+    The path is sampled every ``dt`` s over [0, T]: one MAV_CMD_NAV_WAYPOINT per sample (frame
+    GLOBAL_RELATIVE_ALT, param4 = the path's yaw), each leg preceded by a MAV_CMD_DO_CHANGE_SPEED
+    of the leg's straight-line length over ``dt`` (computed from the rounded positions), so the
+    time allocation puts sample k at t = k dt.
+    """
+    from missions.items import MAV_CMD_DO_CHANGE_SPEED, MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_MISSION
+    from missions.paths import get_path
+    from missions.reference import enu_to_latlon_e7, item_position, psi_to_yaw_deg
+
+    home = home if home is not None else Home()
+    path = get_path(name)
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ValueError(f"sampling step must be a positive number of seconds, got {dt}")
+    n = int(round(path.duration / dt))
+    items: list[MissionItem] = []
+    prev = None
+    speed = None
+    first_speed = None
+    for k in range(n + 1):
+        s = path.sigma(k * dt)
+        lat, lon, z = enu_to_latlon_e7(s.p[0], home)
+        wp = MissionItem(seq=0, frame=MAV_FRAME_GLOBAL_RELATIVE_ALT, command=MAV_CMD_NAV_WAYPOINT,
+                         param4=f32(psi_to_yaw_deg(float(s.psi[0]))), x=lat, y=lon, z=f32(z))
+        here = item_position(wp, home)
+        if prev is not None:
+            leg_speed = f32(float(np.linalg.norm(here - prev)) / dt)
+            if leg_speed != speed:
+                items.append(MissionItem(seq=len(items), frame=MAV_FRAME_MISSION,
+                                         command=MAV_CMD_DO_CHANGE_SPEED, param1=1.0, param2=leg_speed,
+                                         param3=-1.0))
+                speed = leg_speed
+                first_speed = first_speed or leg_speed
+        items.append(MissionItem(**{**wp.as_dict(), "seq": len(items)}))
+        prev = here
+    comment = (f"{name}: appendix A path sampled every {dt:g} s (tools/gen_missions.py from "
+               "missions/paths.py)")
+    return Mission(home, items, cruise_speed=first_speed, hover_speed=5.0, comments=[comment])
 
 
 def read_mission(path: str | Path) -> Mission:

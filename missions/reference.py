@@ -43,8 +43,8 @@ from sitl.geodesy import Home, geodetic_to_ned, ned_to_geodetic
 DEFAULT_CRUISE_SPEED = 16.0  # m/s, the speed before any DO_CHANGE_SPEED (paper's turns: 15.7 m/s)
 DEFAULT_LOITER_RADIUS = 50.0  # m, the paper's R; a loiter item with param3 = 0 uses it
 LOITER_KNOTS_PER_TURN = 12  # spline knots per loiter turn (the circle is met to < 1 cm)
-CHECK_DT = 0.05  # s, feasibility sampling step (at least CHECK_PER_LEG samples per leg)
-CHECK_PER_LEG = 16
+CHECK_DT = 0.1  # s, feasibility sampling step (and at least CHECK_PER_LEG samples per leg)
+CHECK_PER_LEG = 12
 POS_ORDER = 5  # minimum-crackle: 9th-order legs, continuous to the 8th derivative
 TAU_C = 3.0  # s: legs longer than this are shaped by the acceleration term (solve_qp_spline)
 ACCEL_WEIGHT = TAU_C**-6
@@ -69,8 +69,15 @@ class PiecewisePoly:
         order = coef.shape[1]
         self._n = np.arange(order)
         # ddt[k][n] = n! / (n - k)!: the factor of s^(n-k) in the k-th s-derivative.
-        self._fall = np.array([[factorial(n) / factorial(n - k) if n >= k else 0.0 for n in range(order)]
-                               for k in range(order)])
+        fall = np.array([[factorial(n) / factorial(n - k) if n >= k else 0.0 for n in range(order)]
+                         for k in range(order)])
+        # D[i, k, m]: coefficient of s^m in the k-th time derivative on leg i.
+        legs, _, dim = coef.shape
+        self._D = np.zeros((legs, order, order, dim))
+        for k in range(order):
+            m = order - k
+            self._D[:, k, :m, :] = coef[:, k:, :] * fall[k, k:][None, :, None] / self.h[:, None, None] ** k
+        self._pow = np.arange(order)
 
     @property
     def t_start(self) -> float:
@@ -87,15 +94,13 @@ class PiecewisePoly:
     def derivs(self, t: float, nder: int) -> np.ndarray:
         """Values and time derivatives 0..nder at t, shape (nder + 1, dim) (legs extrapolate)."""
         i = self.leg(t)
-        h = self.h[i]
-        s = (t - self.knots[i]) / h
-        c = self.coef[i]
-        order = c.shape[0]
-        out = np.zeros((nder + 1, c.shape[1]))
-        for k in range(min(nder, order - 1) + 1):
-            pw = np.zeros(order)
-            pw[k:] = s ** (self._n[k:] - k)
-            out[k] = (self._fall[k] * pw) @ c / h**k
+        s = (t - self.knots[i]) / self.h[i]
+        pw = s**self._pow
+        order = len(self._pow)
+        k = min(nder, order - 1) + 1
+        out = np.einsum("m,kmd->kd", pw, self._D[i, :k])
+        if k < nder + 1:
+            out = np.vstack([out, np.zeros((nder + 1 - k, out.shape[1]))])
         return out
 
 
@@ -359,8 +364,8 @@ def _check_feasible(ref, t_a: float, t_b: float, airframe: Airframe, knots: np.n
             k = int(bad[0])
             raise MissionError(
                 seq, f"{what}: at t = {t:.2f} s the reference needs {INPUT_NAMES[k]} = {u[k]:.4g}, outside "
-                f"the airframe {airframe.name!r} limits [{lo[k]:.4g}, {hi[k]:.4g}]; lower the speed or "
-                "smooth the turn")
+                f"the airframe {airframe.name!r} limits [{lo[k]:.4g}, {hi[k]:.4g}]; lower the speed, smooth "
+                "the turn or align the yaw (param4) with the path")
 
 
 def loiter_reference(
@@ -607,6 +612,36 @@ def build_reference(
         first_leg = False
         return (dist + extra) / speed
 
+    open_loiter: tuple | None = None  # a LOITER_TURNS whose exit depends on the next position
+
+    def leave_loiter(lo: tuple, target: np.ndarray) -> None:
+        """Continue the finished loiter to the tangent point that faces ``target`` (the exit)."""
+        center, radius, direction, z, ph_end, heading_end, seq, sp_lo = lo
+        rel = target[:2] - center
+        dist = float(np.hypot(*rel))
+        if dist <= radius * 1.001:
+            return  # the next position is on or inside the circle: leave where the turns end
+        beta = math.atan2(rel[1], rel[0])
+        ph_x = None
+        for s_ in (1.0, -1.0):
+            ph = beta + s_ * math.acos(radius / dist)
+            tp = center + radius * np.array([math.cos(ph), math.sin(ph)])
+            if float(np.dot(target[:2] - tp, direction * np.array([-math.sin(ph), math.cos(ph)]))) > 0:
+                ph_x = ph
+        assert ph_x is not None
+        extra = (direction * (ph_x - ph_end)) % (2.0 * math.pi)
+        n_x = int(math.ceil(extra / (2.0 * math.pi / LOITER_KNOTS_PER_TURN) - 1e-9))
+        if n_x == 0:
+            return
+        knots[-1].seq = None
+        dphi = extra / n_x
+        for k in range(1, n_x + 1):
+            ph = ph_end + direction * k * dphi
+            p = np.array([center[0] + radius * math.cos(ph), center[1] + radius * math.sin(ph), z])
+            knots.append(_Knot(knots[-1].t + radius * dphi / sp_lo, p, heading_end + direction * k * dphi,
+                               seq if k == n_x else None))
+        reached[seq] = knots[-1].t
+
     for it in fly:
         if end_circle is not None:
             raise MissionError(it.seq, f"{it.describe()} follows the MAV_CMD_NAV_LOITER_UNLIM of seq "
@@ -636,6 +671,9 @@ def build_reference(
             raise MissionError(it.seq, f"{it.describe()}: autocontinue = 0 (stop and wait) is not "
                                "supported: the reference flies through at speed")
         pos = item_position(it, home)
+        if open_loiter is not None:
+            leave_loiter(open_loiter, pos)
+            open_loiter = None
         if it.command == MAV_CMD_NAV_WAYPOINT:
             if not (math.isnan(it.param1) or it.param1 == 0.0):
                 raise MissionError(it.seq, f"{it.describe()}: hold time param1 = {it.param1:g} s is not "
@@ -706,6 +744,8 @@ def build_reference(
             knots.append(_Knot(knots[-1].t + radius * dphi / speed, p,
                                heading + direction * k * dphi, it.seq if k == n else None))
         reached[it.seq] = knots[-1].t
+        open_loiter = (center, radius, direction, pos[2], ph_in + direction * n * dphi,
+                       heading + direction * n * dphi, it.seq, speed)
     if not knots:
         raise MissionError(None, "the mission has no navigation item (no position to fly to)")
     for s in pending:

@@ -19,7 +19,7 @@ from sitl.plant import DEFAULT_PHYSICS_RATE
 from sitl.simulate import CSV_COLUMNS, DEFAULT_CONTROL_RATE, SimResult, simulate
 
 # Modules that add subcommands through ``register(subparsers)`` (see sitl/cliutil.py).
-SUBCOMMAND_MODULES: tuple[str, ...] = ("sitl.experiment_cli", "mavlink_bridge.cli")
+SUBCOMMAND_MODULES: tuple[str, ...] = ("sitl.experiment_cli", "mavlink_bridge.cli", "missions.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-hold-compensation", action="store_true",
                      help="apply the law's output as is (no feed-forward hold correction)")
     sim.add_argument("--csv", type=Path, default=None, help="write one row per control step")
+    sim.add_argument("--log", type=Path, default=None, metavar="FILE.mcap",
+                     help="write an MCAP flight log for Foxglove and tailsitter plot (docs/logs.md)")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
     sim.set_defaults(func=cmd_sim)
     for module in SUBCOMMAND_MODULES:
@@ -77,10 +79,23 @@ def cmd_sim(args: argparse.Namespace) -> int:
                            hold_compensation=not args.no_hold_compensation)
     if args.csv is not None and not args.csv.parent.exists():
         raise UsageError(f"--csv: folder {args.csv.parent} does not exist")
+    recorder = None
+    if args.log is not None:
+        from sitl.flightlog import SimRecorder
+
+        if not args.log.parent.exists():
+            raise UsageError(f"--log: folder {args.log.parent} does not exist")
+        recorder = SimRecorder(args.log, path, ctrl, ctrl_af, duration, metadata={
+            "path": args.path, "controller": args.controller, "seed": str(seed)})
+    res = None
     try:
-        res = simulate(path, ctrl, plant_af, duration, seed, args.rate, args.physics_rate, ctrl_af)
+        res = simulate(path, ctrl, plant_af, duration, seed, args.rate, args.physics_rate, ctrl_af,
+                       on_step=recorder)
     except ValueError as exc:  # e.g. a control period that is not a multiple of the physics step
         raise UsageError(str(exc)) from None
+    finally:
+        if recorder is not None:
+            recorder.finish(res.diverged if res is not None else "t = 0: the flight did not start")
     if args.csv is not None:
         write_csv(args.csv, res)
     summary = {

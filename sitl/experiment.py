@@ -88,6 +88,7 @@ class RunSpec:
     plant_airframe: Airframe
     controller_airframe: Airframe
     save_every: int = DEFAULT_SAVE_EVERY
+    hold_compensation: bool = True
 
 
 @dataclass
@@ -129,7 +130,8 @@ def run_one(spec: RunSpec) -> RunOutcome:
 
 def _run_one(spec: RunSpec) -> RunOutcome:
     ref = get_path(spec.path)
-    ctrl = make_controller(spec.controller, ref, spec.controller_airframe, spec.control_rate)
+    ctrl = make_controller(spec.controller, ref, spec.controller_airframe, spec.control_rate,
+                           hold_compensation=spec.hold_compensation)
     res = simulate(ref, _Guarded(ctrl), spec.plant_airframe, spec.duration, spec.seed, spec.control_rate,
                    spec.physics_rate, spec.controller_airframe)
     if res.steps:
@@ -156,8 +158,9 @@ def _run_one(spec: RunSpec) -> RunOutcome:
         "duration": spec.duration,
         "control_rate": spec.control_rate,
         "physics_rate": spec.physics_rate,
+        "hold_compensation": spec.hold_compensation,
         "saturated_steps": dict(zip(("T1", "T2", "d1", "d2"), res.saturated.tolist())),
-        "controller_saturations": dict(getattr(ctrl, "saturations", {})),
+        "controller_internals": dict(getattr(ctrl, "internals", {})),  # e.g. CSFL's limit counters
         "wall_s": res.wall_s,
     }
     keep = slice(None, None, max(1, spec.save_every))
@@ -182,6 +185,7 @@ class Campaign:
     control_rate: float = DEFAULT_CONTROL_RATE
     physics_rate: float = DEFAULT_PHYSICS_RATE
     save_every: int = DEFAULT_SAVE_EVERY
+    hold_compensation: bool = True  # the registry's feed-forward hold correction
     pairs: list[tuple[str, str]] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
@@ -204,7 +208,7 @@ class Campaign:
             for i in range(self.runs):
                 out.append(RunSpec(path, ctrl, i, run_seed(self.seed, path, i), duration,
                                    self.control_rate, self.physics_rate, self.plant_airframe,
-                                   self.controller_airframe, self.save_every))
+                                   self.controller_airframe, self.save_every, self.hold_compensation))
         return out
 
     def check_controllers(self) -> None:
@@ -428,16 +432,23 @@ def plot_mse(out: Path, pairs: Sequence[tuple[str, str]], summaries: Sequence[di
     units = {"p": "m²", "v": "(m/s)²", "q": "rad²", "omega": "(rad/s)²"}
     fig, axes = plt.subplots(1, len(SUBSPACES), figsize=(4.2 * len(SUBSPACES), 4.2))
     width = 0.8 / len(ctrls)
+    any_bad = False
     for ax, k in zip(axes, SUBSPACES):
         for ci, c in enumerate(ctrls):
             data, pos = [], []
             for pi, p in enumerate(paths):
-                vals = [s["mse"][k] for s in summaries
-                        if s["path"] == p and s["controller"] == c and s["status"] == "ok"]
+                runs = [s for s in summaries if s["path"] == p and s["controller"] == c]
+                vals = [s["mse"][k] for s in runs if s["status"] == "ok"]
                 vals = [v for v in vals if v > 0 and math.isfinite(v)]
+                x = pi - 0.4 + width * (ci + 0.5)
                 if vals:
                     data.append(vals)
-                    pos.append(pi - 0.4 + width * (ci + 0.5))
+                    pos.append(x)
+                bad = sum(s["status"] != "ok" for s in runs)
+                if bad:  # diverged flights are left out of the boxes: say how many
+                    ax.annotate(f"{bad} div.", (x, 0.99), xycoords=("data", "axes fraction"),
+                                ha="center", va="top", fontsize=6, color="red", rotation=90)
+                    any_bad = True
             if data:
                 bp = ax.boxplot(data, positions=pos, widths=width * 0.85, patch_artist=True,
                                 manage_ticks=False)
@@ -451,6 +462,9 @@ def plot_mse(out: Path, pairs: Sequence[tuple[str, str]], summaries: Sequence[di
         ax.set_title(f"MSE {k} [{units[k]}]")
         ax.grid(True, which="both", axis="y", alpha=0.3)
     axes[0].legend(fontsize=7)
+    if any_bad:
+        fig.suptitle("red: number of diverged flights of that pair, left out of its box", fontsize=8,
+                     color="red", x=0.99, ha="right")
     fig.tight_layout()
     dest = out / "fig3_mse.png"
     fig.savefig(dest, dpi=110)
@@ -586,6 +600,7 @@ def run_campaign(
         "control_rate": campaign.control_rate,
         "physics_rate": campaign.physics_rate,
         "save_every": campaign.save_every,
+        "hold_compensation": campaign.hold_compensation,
         "plant_airframe": asdict(campaign.plant_airframe),
         "controller_airframe": asdict(campaign.controller_airframe),
         "executor": f"dask {scheduler}" if scheduler else f"local, {jobs} process(es)",

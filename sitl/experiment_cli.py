@@ -75,6 +75,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="output folder, must be new or empty (default runs/experiment-<UTC time>)")
     p.add_argument("--save-every", type=positive_int("save-every"), default=DEFAULT_SAVE_EVERY,
                    help=f"keep every N-th control step in the per-run CSV (default {DEFAULT_SAVE_EVERY})")
+    p.add_argument("--no-hold-compensation", action="store_true",
+                   help="apply each law's output as is (no feed-forward hold correction)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_experiment)
@@ -88,7 +90,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / time.strftime("experiment-%Y%m%d-%H%M%S", time.gmtime())
     try:
         campaign = Campaign(plant_af, ctrl_af, args.paths, args.controllers, args.runs, args.seed,
-                            args.duration, args.rate, args.physics_rate, args.save_every)
+                            args.duration, args.rate, args.physics_rate, args.save_every,
+                            hold_compensation=not args.no_hold_compensation)
         res = run_campaign(campaign, out, jobs=args.jobs, scheduler=args.scheduler,
                            progress=not args.no_progress, figures=not args.no_figures,
                            log=lambda m: print(f"tailsitter experiment: {m}", file=sys.stderr))

@@ -65,7 +65,8 @@ class PlantStats:
     steps: int = 0  # released control steps flown
     held_steps: int = 0  # steps answered while on the launcher
     resent: int = 0  # state messages resent after a timeout (lockstep)
-    late: int = 0  # answers for an older step, ignored (lockstep); steps without an answer (real time)
+    late: int = 0  # answers that arrived for an older step (lockstep: ignored)
+    missed: int = 0  # real time: steps whose answer was not there by the next tick
     duplicates: int = 0  # second answers for the current step, ignored
     bad_packets: int = 0
     release_usec: int | None = None
@@ -80,6 +81,7 @@ class PlantStats:
             "held_steps": self.held_steps,
             "resent": self.resent,
             "late": self.late,
+            "missed": self.missed,
             "duplicates": self.duplicates,
             "bad_packets": self.bad_packets,
             "release_usec": self.release_usec,
@@ -128,6 +130,8 @@ class PlantProcess:
         self.stats = PlantStats()
         self.released = False
         self.u_last = np.zeros(4)
+        self._applied_usec = -1  # time_usec of the newest answer applied
+        self._late = None
         self.k = 0  # simulated step index: time_usec = k * period_us
         self.log_t: list[float] = []
         self.log_xi: list[np.ndarray] = []
@@ -153,7 +157,11 @@ class PlantProcess:
             self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_TAILSITTER, 8, 0, 0, 4))
 
     def _take(self, answers: list, want_usec: int) -> object | None:
-        """The answer for ``want_usec`` among ``answers``; counts late and duplicate ones."""
+        """The answer for ``want_usec`` among ``answers``; counts late and duplicate ones.
+
+        The newest late answer (for an older step, but newer than any applied) is kept in
+        ``self._late``: real time uses it as the freshest input when the current one is late.
+        """
         hit = None
         for m in answers:
             if m.get_type() != "HIL_ACTUATOR_CONTROLS":
@@ -164,29 +172,38 @@ class PlantProcess:
                 self.stats.duplicates += 1
             else:
                 self.stats.late += 1
+                newer = self._late is None or m.time_usec > self._late.time_usec
+                if m.time_usec > self._applied_usec and newer:
+                    self._late = m
         return hit
 
     def _apply(self, m: object, rtt: float) -> None:
         """Use the answer ``m`` for the current step: release, or step, or stay held."""
         u = wire.controls_to_input(m.controls, self.airframe)  # type: ignore[attr-defined]
         armed = bool(m.mode & SAFETY_ARMED)  # type: ignore[attr-defined]
+        answered = int(m.time_usec)  # type: ignore[attr-defined]
+        self._applied_usec = max(self._applied_usec, answered)
+        self._late = None
         if not self.released and armed:
+            # t = 0 of the reference is the state this answer was computed for: the same
+            # launcher state as now (in lockstep, this very step).
             self.released = True
-            self.stats.release_usec = self.k * self.period_us
+            self.stats.release_usec = answered
             self._flight_start = time.perf_counter()
-            print(f"tailsitter sitl: released from the launcher at time_usec {self.stats.release_usec}",
+            print(f"tailsitter sitl: released from the launcher at time_usec {answered}",
                   file=sys.stderr, flush=True)
         if self.released:
             if not armed:
                 u = np.zeros(4)
-            self.log_t.append(self.stats.steps * self.dt)
+            k_ref = (self.k * self.period_us - self.stats.release_usec) // self.period_us
+            self.log_t.append(k_ref * self.dt)
             self.log_xi.append(self.plant.xi.copy())
             self.log_u.append(u)
             self.stats.rtt.append(rtt)
             try:
                 self.plant.step(u, self.dt)
             except (NonFiniteError, GimbalLockError) as exc:
-                self.stats.diverged = f"t = {self.stats.steps * self.dt:.3f} s: {exc}"
+                self.stats.diverged = f"t = {k_ref * self.dt:.3f} s: {exc}"
                 raise
             self.stats.steps += 1
             self.stats.flight_wall_s = time.perf_counter() - self._flight_start
@@ -243,6 +260,8 @@ class PlantProcess:
         period = self.dt / float(self.speed)  # type: ignore[arg-type]
         next_tick = time.perf_counter()
         while not self._done():
+            if time.perf_counter() > next_tick + 1.0:  # fell far behind (e.g. suspended): resync
+                next_tick = time.perf_counter()
             want = self.k * self.period_us
             t_send = time.perf_counter()
             self.link.send_bytes(self._state_packet())
@@ -260,22 +279,23 @@ class PlantProcess:
                         hit = got
                         rtt = time.perf_counter() - t_send
             self.stats.bad_packets = self.link.bad_packets
-            if hit is None:
-                self.stats.late += 1
-                if not self.released:
-                    self.stats.held_steps += 1
-                    self.k += 1
-                    continue
-                self._apply_held(t_send)
-            else:
+            if hit is not None:
                 self._apply(hit, rtt)
-            if time.perf_counter() > next_tick + 1.0:  # fell far behind (e.g. suspended): resync
-                next_tick = time.perf_counter()
+                continue
+            self.stats.missed += 1
+            if self._late is not None:  # the freshest input, computed for an earlier state
+                self._apply(self._late, float("nan"))
+            elif not self.released:
+                self.stats.held_steps += 1
+                self.k += 1
+            else:  # nothing new: hold the last input
+                self._apply_held()
 
-    def _apply_held(self, t_send: float) -> None:
+    def _apply_held(self) -> None:
         class _Held:
             controls = wire.input_to_controls(self.u_last, self.airframe)
             mode = SAFETY_ARMED
+            time_usec = self._applied_usec
 
         self._apply(_Held(), float("nan"))
 
@@ -303,6 +323,9 @@ def run_plant(proc: PlantProcess, log: Path | None, stats_json: bool = False) ->
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     code = 0
+    mode = "lockstep" if proc.speed is None else f"real time x{proc.speed:g}"
+    print(f"tailsitter sitl: on the launcher, sending states to {proc.link.url} ({mode}, "
+          f"{proc.control_rate:g} Hz)", file=sys.stderr, flush=True)
     try:
         proc.run()
     except (Stop, KeyboardInterrupt):

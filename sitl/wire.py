@@ -15,7 +15,7 @@ mG) and float32 for the rest.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import asin, atan2, pi, sqrt
+from math import asin, atan2, cos, pi, sin, sqrt
 
 import numpy as np
 
@@ -60,21 +60,24 @@ def _clamp_int16(v: float) -> int:
     return int(max(-INT16_MAX, min(INT16_MAX, round(v))))
 
 
-def rotation_to_quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(w, x, y, z) of the rotation matrix ``r`` (Shepperd's method), with w >= 0."""
-    tr = r[0, 0] + r[1, 1] + r[2, 2]
+def rotation_to_quaternion(r) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of the rotation matrix ``r`` (indexed r[i][j]; Shepperd's method), w >= 0."""
+    r00, r01, r02 = r[0][0], r[0][1], r[0][2]
+    r10, r11, r12 = r[1][0], r[1][1], r[1][2]
+    r20, r21, r22 = r[2][0], r[2][1], r[2][2]
+    tr = r00 + r11 + r22
     if tr > 0.0:
         s = 2.0 * sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        w, x, y, z = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * sqrt(1.0 + r00 - r11 - r22)
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 > r22:
+        s = 2.0 * sqrt(1.0 + r11 - r00 - r22)
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
     else:
-        s = 2.0 * sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
+        s = 2.0 * sqrt(1.0 + r22 - r00 - r11)
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     return float(w), float(x), float(y), float(z)
@@ -98,7 +101,17 @@ def quaternion_to_rotation(q: tuple[float, float, float, float] | np.ndarray) ->
 
 def attitude_quaternion(psi: float, phi: float, theta: float) -> tuple[float, float, float, float]:
     """The wire quaternion (FRD -> NED) of the paper's angles: R_ned_frd = P R diag(1, -1, -1)."""
-    return rotation_to_quaternion(P_ENU_NED @ rotation(psi, phi, theta) @ D_FLU_FRD)
+    cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
+    # Rows of R (sitl.dynamics.rotation) ...
+    r0 = (cps * cth - sps * sph * sth, -sps * cph, cps * sth + sps * sph * cth)
+    r1 = (sps * cth + cps * sph * sth, cps * cph, sps * sth - cps * sph * cth)
+    r2 = (-cph * sth, sph, cph * cth)
+    # ... permuted and signed: P R diag(1, -1, -1) takes rows (1, 0, -2), columns (0, -1, -2).
+    return rotation_to_quaternion((
+        (r1[0], -r1[1], -r1[2]),
+        (r0[0], -r0[1], -r0[2]),
+        (-r2[0], r2[1], r2[2]),
+    ))
 
 
 def paper_angles(q: tuple[float, float, float, float] | np.ndarray, psi_hint: float = 0.0) -> np.ndarray:

@@ -47,9 +47,10 @@ def test_gains_are_critically_damped() -> None:
 
 @pytest.mark.parametrize("path", sorted(PATHS))
 def test_input_on_the_reference_is_the_flat_input(path: str) -> None:
-    """On the reference state every correction vanishes: u = Upsilon[sigma_d] (eq 10)."""
+    """On the reference state every correction vanishes: the law gives u = Upsilon[sigma_d]
+    (eq 10). (The law itself: make_controller adds the registry's hold compensation.)"""
     ref = get_path(path)
-    ctrl = make_controller("csfl", ref, AF, 250.0)
+    ctrl = CSFL(ref, AF, 250.0)
     for t in np.linspace(0.0, 10.0, 7):
         s = ref.sigma(float(t))
         u = ctrl.step(float(t), flat_state(s, AF))
@@ -57,14 +58,20 @@ def test_input_on_the_reference_is_the_flat_input(path: str) -> None:
 
 
 @pytest.mark.parametrize("path", CSFL_PATHS)
-def test_noise_free_tracking_is_essentially_perfect(path: str) -> None:
+@pytest.mark.parametrize("hold_compensation, max_pos, max_att_deg", [(False, 0.01, 0.1), (True, 1e-4, 1e-3)])
+def test_noise_free_tracking_is_essentially_perfect(path: str, hold_compensation: bool, max_pos: float,
+                                                    max_att_deg: float) -> None:
     """From Xi[sigma_d(0)] with no perturbation the only disturbance is the zero-order hold of
-    the input over a 4 ms control period; the loops keep it below 1 cm and 0.1 deg throughout."""
+    the input over a 4 ms control period. The bare law keeps it below 1 cm and 0.1 deg
+    throughout (measured <= 6.1 mm, 0.010 deg, on the landing); with the registry's hold
+    compensation of the feed-forward the error is of order dt^2 (measured <= 9.4e-6 m,
+    1.6e-5 deg)."""
     ref = get_path(path)
-    res = simulate(ref, make_controller("csfl", ref, AF, 250.0), AF, 10.0, seed=None)
+    ctrl = make_controller("csfl", ref, AF, 250.0, hold_compensation=hold_compensation)
+    res = simulate(ref, ctrl, AF, 10.0, seed=None)
     assert res.diverged is None and res.steps == 2500
-    assert res.max_position_error() < 0.01
-    assert attitude_error_deg(res.xi, res.xi_d).max() < 0.1
+    assert res.max_position_error() < max_pos
+    assert attitude_error_deg(res.xi, res.xi_d).max() < max_att_deg
     # ... and it does fly the path: the reference moves tens of metres.
     assert np.linalg.norm(res.xi_d[-1, 0:3] - res.xi_d[0, 0:3]) > 40.0
 

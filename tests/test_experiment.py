@@ -143,7 +143,7 @@ def test_dask_cluster_gives_the_local_numbers(tmp_path: Path) -> None:
 
 def test_unbuilt_controller_fails_clearly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                           capsys: pytest.CaptureFixture) -> None:
-    def not_yet(name, reference, airframe, control_rate):
+    def not_yet(name, reference, airframe, control_rate, **kw):
         raise NotImplementedError(f"controller {name!r} is not built yet")
 
     monkeypatch.setattr(experiment, "make_controller", not_yet)
@@ -198,7 +198,7 @@ class _Blows:
 def test_a_controller_blowing_up_is_a_diverged_flight(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                       capsys: pytest.CaptureFixture) -> None:
     monkeypatch.setattr(experiment, "make_controller",
-                        lambda name, *a: _Blows(OverflowError(34, "Numerical result out of range"), *a))
+                        lambda name, *a, **kw: _Blows(OverflowError(34, "Numerical result out of range"), *a))
     out = tmp_path / "d"
     assert main(["experiment", *TINY, "--jobs", "1", "--no-figures", "--out", str(out)]) == 1
     assert "4 flight(s) diverged" in capsys.readouterr().err
@@ -211,8 +211,22 @@ def test_a_controller_blowing_up_is_a_diverged_flight(tmp_path: Path, monkeypatc
 
 def test_a_bug_in_a_run_is_not_hidden(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(experiment, "make_controller",
-                        lambda name, *a: _Blows(TypeError("a bug"), *a))
+                        lambda name, *a, **kw: _Blows(TypeError("a bug"), *a))
     campaign = Campaign(AF, AF, ["take-off"], ["csfl"], runs=1, duration=1.0)
     with pytest.raises(TypeError, match="a bug") as info:
         run_campaign(campaign, tmp_path / "e", jobs=1, progress=False, figures=False)
     assert "take-off / csfl run 0" in " ".join(getattr(info.value, "__notes__", []))
+
+
+def test_hold_compensation_switch_reaches_the_runs(tmp_path: Path) -> None:
+    out = {}
+    for hc in (True, False):
+        c = Campaign(AF, AF, ["landing"], ["csfl"], runs=1, seed=5, duration=1.0, hold_compensation=hc)
+        res = run_campaign(c, tmp_path / str(hc), jobs=1, progress=False, figures=False)
+        out[hc] = res.summaries[0]
+        assert out[hc]["hold_compensation"] is hc
+        ref = get_path("landing")
+        direct = simulate(ref, make_controller("csfl", ref, AF, 250.0, hold_compensation=hc), AF, 1.0,
+                          out[hc]["seed"])
+        assert direct.mse() == out[hc]["mse"]
+    assert out[True]["mse"] != out[False]["mse"]

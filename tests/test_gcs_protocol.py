@@ -185,3 +185,19 @@ def test_malformed_packets_counted_and_ignored(gcs):
     assert gcs.command(ml.MAV_CMD_NAV_TAKEOFF) == ml.MAV_RESULT_UNSUPPORTED  # still answering
     st = gcs.recv("SYS_STATUS", 3.0, cond=lambda m: m.errors_comm >= 2)  # counted
     assert st is not None
+
+
+def test_table_iii_refusal_at_arming():
+    rig = Rig(("--path", "take-off", "--controller", "psi-dfl-nim"), ("--path", "take-off", "--realtime"))
+    g = GroundStation(rig.gcs_url)
+    try:
+        g.wait_heartbeat(15.0)
+        assert g.upload(ITEMS) == 0
+        healthy = ml.MAV_SYS_STATUS_PREARM_CHECK
+        assert g.recv("SYS_STATUS", 15.0, cond=lambda m: m.onboard_control_sensors_health & healthy)
+        assert g.arm() == ml.MAV_RESULT_DENIED
+        g.recv("STATUSTEXT", 1.0)
+        assert any("may not fly take-off" in t for t in g.statustexts)
+    finally:
+        g.close()
+        rig.stop()

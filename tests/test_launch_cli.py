@@ -51,6 +51,7 @@ def test_human_summary(tmp_path):
     (["--gcs-url", "tcp:1.2.3.4"], "udpin:HOST:PORT"),
     (["--path", "loop-the-loop"], "invalid choice"),
     (["--hil-port", "70000"], "out of range"),
+    (["--path", "take-off", "--controller", "psi-dfl-nim"], "may not fly take-off"),
 ])
 def test_usage_errors(argv, message):
     r = subprocess.run(tailsitter("launch", *argv), capture_output=True, text=True, timeout=60)
@@ -64,12 +65,22 @@ def _start_interactive(tmp_path):
     line = p.stdout.readline()
     m = re.search(r"plant \(pid (\d+)\) and controller \(pid (\d+)\)", line)
     assert m, line + p.stderr.read()
+    deadline = time.monotonic() + 30
+    while "on the launcher" not in _read(tmp_path / "plant.err") and time.monotonic() < deadline:
+        time.sleep(0.1)  # wait until the plant is up (imports are slow on a loaded machine)
     return p, int(m.group(1)), int(m.group(2))
+
+
+def _read(path) -> str:
+    try:
+        return path.read_text()
+    except OSError:
+        return ""
 
 
 def test_ctrl_c_stops_both_without_orphans(tmp_path):
     p, plant, ctrl = _start_interactive(tmp_path)
-    time.sleep(1.0)
+    time.sleep(0.5)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
@@ -80,7 +91,6 @@ def test_ctrl_c_stops_both_without_orphans(tmp_path):
 
 def test_a_crashed_controller_stops_the_plant(tmp_path):
     p, plant, ctrl = _start_interactive(tmp_path)
-    time.sleep(1.0)
     os.kill(ctrl, signal.SIGKILL)
     out, err = p.communicate(timeout=30)
     assert p.returncode == 1
@@ -95,3 +105,16 @@ def test_standalone_processes_reject_bad_input():
     r = subprocess.run(tailsitter("controller", "--controller", "pid"), capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and "invalid choice" in r.stderr
+
+
+def test_realtime_launch_with_speed_factor(tmp_path):
+    argv = tailsitter("launch", "--realtime", "4", "--duration", "1", "--json", "--log-dir", str(tmp_path),
+                      *_ports())
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    # A late first armed answer releases the plant a tick after the controller's t = 0: the log
+    # follows the controller's clock, so the flight may hold one step fewer than 250.
+    assert s["mode"] == "realtime" and 245 <= s["steps"] <= 250
+    assert s["plant"]["realtime_factor"] < 4.4  # paced by the wall clock: never faster than asked
+    assert s["plant"]["resent"] == 0  # real time never resends: a late answer holds the input

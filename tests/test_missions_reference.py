@@ -182,6 +182,28 @@ def test_spline_is_continuous_to_the_fourth_derivative_at_knots() -> None:
     assert np.allclose(natural[5:9], 0.0, atol=1e-6)
 
 
+def test_qp_spline_agrees_with_the_minimum_crackle_spline_and_is_c4() -> None:
+    """The KKT solve of min ∫crackle² over C4 legs is the C8 minimum-crackle spline (two solvers,
+    one optimum); with the acceleration term it stays C4 and interpolating."""
+    from missions.reference import solve_qp_spline
+
+    rng = np.random.default_rng(5)
+    knots = np.cumsum(np.r_[0.0, rng.uniform(0.5, 2.0, 7)])
+    vals = rng.normal(0, 10, (8, 2))
+    start = rng.normal(0, 1, (4, 2))
+    a = solve_spline(knots, vals, 5, start=start)
+    b = solve_qp_spline(knots, vals, start=start, weights={5: 1.0})
+    for t in np.linspace(knots[0], knots[-1], 37):
+        assert np.allclose(a.derivs(t, 4), b.derivs(t, 4), rtol=1e-6, atol=1e-6)
+    c = solve_qp_spline(knots, vals, start=start)
+    assert np.allclose(c.derivs(knots[0], 4)[1:], start, atol=1e-8)
+    for k, t in enumerate(knots):
+        assert np.allclose(c.derivs(t, 0)[0], vals[k], atol=1e-8)
+    for t in knots[1:-1]:
+        left, right = c.derivs(t - 1e-9, 4), c.derivs(t + 1e-9, 4)
+        assert np.max(np.abs(left - right) / (1 + np.abs(left))) < 1e-5
+
+
 def test_mission_reference_is_smooth_across_waypoints() -> None:
     mission = read_plan(FILES / "acrobatic-turn.plan")
     ref = build_reference(mission.items, mission.home, AF)
@@ -246,14 +268,21 @@ def test_loiter_turns_and_unlimited_loiter_items() -> None:
     ref = build_reference(items, HOME, AF)
     wt = ref.waypoint_times
     assert wt[0] == 0.0 and wt[1] == 0.0 and wt[0] < wt[2] < wt[3] < wt[4] < wt[5]
-    # One full turn of radius 60 at 15 m/s takes 2 pi 60 / 15 = 25.1 s between entering and leaving.
+    # One full turn of radius 60 at 15 m/s (2 pi 60 / 15 = 25.1 s), then on round the circle to the
+    # tangent point that faces the next waypoint: the loiter is left heading straight for it.
     knot_of = {s: t for s, t in zip(ref.knot_seqs, ref.knot_times) if s is not None}
-    i3 = list(ref.knot_times).index(knot_of[3])
-    t_in = ref.knot_times[i3 - LOITER_KNOTS]
-    assert knot_of[3] - t_in == pytest.approx(2 * math.pi * 60.0 / 15.0, rel=1e-9)
-    for t in np.linspace(t_in, knot_of[3], 50):
+    t_in = ref.knot_times[list(ref.knot_times).index(knot_of[2]) + 1]  # the tangential entry
+    t_out = wt[3]
+    assert 2 * math.pi * 60.0 / 15.0 <= t_out - t_in < 2 * 2 * math.pi * 60.0 / 15.0
+    for t in np.linspace(t_in, t_out, 60):
         d = np.hypot(*(ref.sigma(t).p[0, :2] - c[:2]))
-        assert abs(d - 60.0) < 0.3, d
+        assert abs(d - 60.0) < 0.1, d
+    s_out = ref.sigma(t_out)
+    to_wp = item_position(items[4], HOME) - s_out.p[0]
+    cos = float(np.dot(s_out.p[1], to_wp)) / (np.linalg.norm(s_out.p[1]) * np.linalg.norm(to_wp))
+    assert cos > 0.999
+    r_vec = s_out.p[0, :2] - c[:2]
+    assert r_vec[0] * s_out.p[1, 1] - r_vec[1] * s_out.p[1, 0] > 0  # param3 < 0: counter-clockwise
     # After the end the reference stays on the unlimited loiter's circle, joined smoothly.
     te = ref.t_end
     assert _jet_gap(ref.sigma(te), ref.end_loiter.sigma(te)) < 1e-6
@@ -262,9 +291,6 @@ def test_loiter_turns_and_unlimited_loiter_items() -> None:
         assert np.hypot(*(s.p[0, :2] - [700.0, -300.0])) == pytest.approx(50.0, abs=0.02)  # degE7
         assert s.p[0, 2] == pytest.approx(45.0, abs=1e-3)
     assert ref.item_at(te + 50.0) == 5
-
-
-LOITER_KNOTS = 12  # missions.reference.LOITER_KNOTS_PER_TURN for one turn
 
 
 def test_mission_end_joins_a_loiter_tangent_to_the_last_leg() -> None:
@@ -407,6 +433,11 @@ def test_bad_plan_files_name_the_item(tmp_path: Path) -> None:
     p.write_text(json.dumps(bad))
     with pytest.raises(MissionFileError, match=r"items\[4\]\.params\[4\] must be a number"):
         read_plan(p)
+    bad = json.loads(json.dumps(good))
+    bad["mission"]["items"][0]["params"][5] = None  # QGC writes NaN as null; no longitude here
+    p.write_text(json.dumps(bad))
+    with pytest.raises(MissionFileError, match=r"items\[0\]: command 16 is a position but"):
+        read_plan(p)
     with pytest.raises(MissionFileError, match="no such file"):
         read_plan(tmp_path / "missing.plan")
 
@@ -449,3 +480,114 @@ def test_waypoints_round_trip(tmp_path: Path) -> None:
     p.write_text(waypoints_text(m))
     again = read_waypoints(p)
     assert again.home == m.home and [i.as_dict() for i in again.items] == [i.as_dict() for i in m.items]
+
+
+def test_missions_command_lists_and_checks(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from sitl.cli import main
+
+    assert main(["missions", "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert sorted((r["name"], r["format"]) for r in rows) == sorted(
+        (n, f) for n in PATHS for f in ("plan", "waypoints"))
+    for r in rows:
+        assert r["status"] == "ok" and r["waypoints"] == 11 and r["duration"] == pytest.approx(10.0, abs=1e-4)
+    bad = tmp_path / "bad.waypoints"
+    bad.write_text("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t47.3977420\t8.5455940\t488\t1\n1\t0\t3\t22\n")
+    assert main(["missions", str(bad)]) == 1
+    assert "bad.waypoints: line 3: expected 12 whitespace-separated fields" in capsys.readouterr().out
+    assert main(["missions", str(FILES / "landing.plan"), "--airframe", "ux5-realistic"]) == 1
+    assert "mission item 2" in capsys.readouterr().out
+
+
+def test_item_from_a_mission_item_int_off_the_wire() -> None:
+    """Pack a shipped item as MISSION_ITEM_INT (MAVLink 2), parse it back: the same item (float32)."""
+    from pymavlink.dialects.v20 import common
+
+    mav = common.MAVLink(None, srcSystem=255, srcComponent=190)
+    m = read_plan(FILES / "ascending-turn.plan")
+    for it in m.items[:4]:
+        msg = mav.mission_item_int_encode(1, 1, **it.as_dict())
+        parsed = common.MAVLink(None).parse_char(msg.pack(mav))
+        assert parsed.get_type() == "MISSION_ITEM_INT"
+        back = MissionItem.from_msg(parsed)
+        assert back == it.float32()
+        # the file holds the shortest decimal of each float32: it reads back from the wire unchanged
+        assert (f32(back.param2), f32(back.param4), f32(back.z)) == (it.param2, it.param4, it.z)
+    with pytest.raises(MissionError, match="no field 'seq'"):
+        MissionItem.from_msg(object())
+
+
+@pytest.mark.parametrize("name", ["ascending-turn", "take-off"])
+def test_closed_loop_flight_of_a_mission_matches_the_analytic_path(name: str) -> None:
+    """CSFL flying the reference rebuilt from the .plan (with the eq-28 bias, seed 0) tracks as it
+    does on the analytic path: the same MSE to 1 %."""
+    from controller.registry import make_controller
+    from sitl.simulate import simulate
+
+    ref = build_reference(read_plan(FILES / f"{name}.plan").items, HOME, AF)
+    out = {}
+    for label, r in (("mission", ref), ("analytic", PATHS[name])):
+        try:
+            ctrl = make_controller("csfl", r, AF, 250.0)
+        except NotImplementedError as exc:  # pragma: no cover - the controllers are built elsewhere
+            pytest.skip(str(exc))
+        res = simulate(r, ctrl, AF, 10.0, seed=0)
+        assert res.diverged is None
+        out[label] = res.mse()
+    for k in ("p", "v", "q", "omega"):
+        assert out["mission"][k] == pytest.approx(out["analytic"][k], rel=0.01), k
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=15, deadline=None)
+@given(turns=st.lists(st.floats(-0.5, 0.5), min_size=2, max_size=6),
+       legs=st.lists(st.floats(80.0, 200.0), min_size=6, max_size=6),
+       climb=st.floats(-0.05, 0.05), speed=st.floats(12.0, 20.0))
+def test_random_gentle_missions_pass_their_waypoints_on_time(turns, legs, climb, speed) -> None:
+    """Any gentle mission: the reference is at each waypoint at its reach time, legs last
+    length / speed, the current item only moves forward, and it is C4 at the knots."""
+    heading, p = 0.0, np.array([0.0, 0.0, 60.0])
+    items = [_wp(0, p), _speed(1, speed)]
+    for k, dh in enumerate(turns):
+        heading += dh
+        p = p + legs[k] * np.array([math.cos(heading), math.sin(heading), climb])
+        items.append(_wp(len(items), p))
+    try:
+        ref = build_reference(items, HOME, AF)
+    except MissionError as exc:  # infeasible is allowed, but it must name one of the items
+        assert exc.seq in {it.seq for it in items}
+        return
+    wps = [it for it in items if it.command == MAV_CMD_NAV_WAYPOINT]
+    for a, b in zip(wps[:-1], wps[1:]):
+        ta, tb = ref.waypoint_times[a.seq], ref.waypoint_times[b.seq]
+        length = np.linalg.norm(item_position(b, HOME) - item_position(a, HOME))
+        assert tb - ta == pytest.approx(length / np.float32(speed), rel=1e-6)
+        assert np.allclose(ref.sigma(tb).p[0], item_position(b, HOME), atol=1e-6)
+        if b is wps[-1]:  # the join to the end loiter starts with the mission's jet (C4, not C5)
+            assert _jet_gap(ref.sigma(tb), ref.end_loiter.sigma(tb)) < 1e-9
+        else:
+            assert _jet_gap(ref.sigma(tb - 1e-7), ref.sigma(tb + 1e-7)) < 1e-4
+    seen = [ref.item_at(t) for t in np.linspace(0.0, ref.t_end + 1.0, 40)]
+    assert seen == sorted(seen) and seen[-1] == items[-1].seq
+
+
+def test_ardupilot_style_upload_with_home_as_seq_0() -> None:
+    """MAVProxy's ``wp load`` sends row 0 (home) as seq 0: with home_item=True it is not flown."""
+    m = read_waypoints(FILES / "landing.waypoints")
+    lat, lon = round(m.home.lat * 1e7), round(m.home.lon * 1e7)
+    home_row = MissionItem(seq=0, frame=MAV_FRAME_GLOBAL, command=MAV_CMD_NAV_WAYPOINT, current=1,
+                           x=lat, y=lon, z=m.home.alt)
+    shifted = [home_row] + [MissionItem(**{**it.as_dict(), "seq": it.seq + 1}) for it in m.items]
+    a = build_reference(m.items, m.home, AF)
+    b = build_reference(shifted, m.home, AF, home_item=True)
+    assert b.waypoint_times[0] == 0.0
+    for seq, t in a.waypoint_times.items():
+        assert b.waypoint_times[seq + 1] == pytest.approx(t)
+    assert b.item_at(0.5) == a.item_at(0.5) + 1
+    assert _jet_gap(a.sigma(3.3), b.sigma(3.3)) < 1e-12
+    # Without the flag the home row is flown as a first waypoint that coincides with the second.
+    with pytest.raises(MissionError, match="mission item 1: .* is at the previous position"):
+        build_reference(shifted, m.home, AF)

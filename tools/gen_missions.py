@@ -18,22 +18,12 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from missions.items import (  # noqa: E402
-    MAV_CMD_DO_CHANGE_SPEED,
-    MAV_CMD_NAV_WAYPOINT,
-    MAV_FRAME_GLOBAL_RELATIVE_ALT,
-    MAV_FRAME_MISSION,
-    MissionItem,
-)
 from missions.paths import PATHS  # noqa: E402
-from missions.plan_io import Mission, f32, plan_dict, waypoints_text  # noqa: E402
-from missions.reference import enu_to_latlon_e7, item_position, psi_to_yaw_deg  # noqa: E402
+from missions.plan_io import Mission, mission_from_path, plan_dict, waypoints_text  # noqa: E402
 from sitl.geodesy import Home  # noqa: E402
 
 OUT_DIR = ROOT / "missions" / "files"
@@ -43,32 +33,7 @@ HOME = Home()
 
 def path_mission(name: str, home: Home = HOME, dt: float = SAMPLE_DT) -> Mission:
     """The mission flying path ``name`` of missions/paths.py (see the module docstring)."""
-    path = PATHS[name]
-    n = int(round(path.duration / dt))
-    items: list[MissionItem] = []
-    prev = None
-    speed = None
-    first_speed = None
-    for k in range(n + 1):
-        s = path.sigma(k * dt)
-        lat, lon, z = enu_to_latlon_e7(s.p[0], home)
-        wp = MissionItem(seq=0, frame=MAV_FRAME_GLOBAL_RELATIVE_ALT, command=MAV_CMD_NAV_WAYPOINT,
-                         param1=0.0, param2=0.0, param3=0.0, param4=f32(psi_to_yaw_deg(float(s.psi[0]))),
-                         x=lat, y=lon, z=f32(z))
-        here = item_position(wp, home)
-        if prev is not None:
-            leg_speed = f32(float(np.linalg.norm(here - prev)) / dt)
-            if leg_speed != speed:
-                items.append(MissionItem(seq=len(items), frame=MAV_FRAME_MISSION,
-                                         command=MAV_CMD_DO_CHANGE_SPEED, param1=1.0, param2=leg_speed,
-                                         param3=-1.0, param4=0.0))
-                speed = leg_speed
-                first_speed = first_speed or leg_speed
-        items.append(MissionItem(**{**wp.as_dict(), "seq": len(items)}))
-        prev = here
-    comment = (f"{name}: appendix A path sampled every {dt:g} s (tools/gen_missions.py from "
-               "missions/paths.py)")
-    return Mission(home, items, cruise_speed=first_speed, hover_speed=5.0, comments=[comment])
+    return mission_from_path(name, home, dt)
 
 
 def render(name: str) -> dict[str, str]:

@@ -1,0 +1,166 @@
+"""Each end of the HIL link on its own, with pymavlink framing real packets on the other end.
+
+* The controller process, fed HIL_STATE_QUATERNION by the test: one answer per state echoing
+  time_usec, a repeated state answered again with the same bytes, an older state ignored,
+  SAFETY_ARMED only once armed and in Mission, LOCKSTEP flag.
+* The plant process, answered by the test: HEARTBEAT, states stamped k * 4000 µs, held on the
+  launcher until an armed answer, a state resent when no answer comes.
+"""
+
+import socket
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as ml
+
+from controller.flat import flat_state
+from mavlink_bridge.gcs import GroundStation
+from mavlink_bridge.missionfile import path_items
+from mavlink_bridge.testing import Rig, free_udp_ports, tailsitter
+from missions.paths import get_path
+from sitl import wire
+from sitl.airframe import load_airframe
+from sitl.geodesy import Home
+
+AF = load_airframe()
+PATH = get_path("ascending-turn")
+
+
+class FakePlantEnd:
+    """The test's end of the controller's HIL link: a UDP socket and a pymavlink codec."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(2.0)
+        self.dest = ("127.0.0.1", port)
+        self.mav = ml.MAVLink(None, 1, 25)
+
+    def state_bytes(self, usec: int) -> bytes:
+        h = wire.state_to_hil(flat_state(PATH.sigma(0.0), AF), usec, Home())
+        return self.mav.hil_state_quaternion_encode(**h.as_kwargs()).pack(self.mav)
+
+    def exchange(self, pkt: bytes, expect: bool = True):
+        self.sock.sendto(pkt, self.dest)
+        try:
+            data, _ = self.sock.recvfrom(65535)
+        except TimeoutError:
+            assert not expect, "no answer"
+            return None, None
+        msgs = ml.MAVLink(None).parse_buffer(data)
+        return msgs[0], data
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture()
+def controller_face():
+    rig = Rig(("--path", "ascending-turn"), plant=False)
+    end = FakePlantEnd(rig.hil_port)
+    gcs = GroundStation(rig.gcs_url)
+    try:
+        gcs.wait_heartbeat(15.0)
+        yield end, gcs
+    finally:
+        end.close()
+        gcs.close()
+        rig.stop()
+
+
+def test_controller_answers_once_per_state(controller_face):
+    end, gcs = controller_face
+    first = None
+    for _ in range(50):  # the controller may still be binding its socket
+        first, raw = end.exchange(end.state_bytes(4000), expect=False)
+        if first is not None:
+            break
+        time.sleep(0.1)
+    assert first.get_type() == "HIL_ACTUATOR_CONTROLS" and first.time_usec == 4000
+    assert first.flags & 1 and not first.mode & 128  # lockstep, disarmed
+    assert list(first.controls) == [0.0] * 16
+    again, raw2 = end.exchange(end.state_bytes(4000))  # a resent state: the cached answer again
+    assert raw2 == raw
+    ans, _ = end.exchange(end.state_bytes(8000))
+    assert ans.time_usec == 8000
+    end.sock.settimeout(0.3)
+    stale, _ = end.exchange(end.state_bytes(4000), expect=False)  # older than the last: ignored
+    assert stale is None
+    end.sock.settimeout(2.0)
+    assert gcs.upload(path_items(PATH, Home(), 3)) == 0
+    end.exchange(end.state_bytes(12000))  # the link is alive: arming is allowed
+    assert gcs.arm() == 0
+    ans, _ = end.exchange(end.state_bytes(16000))
+    assert not ans.mode & 128  # armed on the launcher: not live until Mission starts
+    assert gcs.start_mission() == 0
+    ans, _ = end.exchange(end.state_bytes(20000))
+    assert ans.mode & 128 and ans.mode & 4 and ans.time_usec == 20000
+    u = wire.controls_to_input(ans.controls, AF)
+    from controller.registry import make_controller
+
+    expected = make_controller("open-loop", PATH, AF, 250.0).step(0.0, flat_state(PATH.sigma(0.0), AF))
+    assert u == pytest.approx(expected, rel=1e-5)  # t = 0 at the release
+    # A restarted plant (its clock back at 0) is answered, disarmed, instead of being ignored.
+    ans, _ = end.exchange(end.state_bytes(0))
+    assert ans.time_usec == 0 and not ans.mode & 128
+    gcs.recv("STATUSTEXT", 2.0, cond=lambda m: "Plant restarted" in m.text)
+    assert any("Plant restarted" in t for t in gcs.statustexts)
+
+
+def test_plant_heartbeat_states_launcher_and_resend(tmp_path):
+    port, = free_udp_ports(1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    sock.settimeout(10.0)
+    plant = subprocess.Popen(tailsitter("sitl", "--url", f"udpout:127.0.0.1:{port}", "--no-noise",
+                                        "--resend-timeout", "0.1", "--steps", "3", "--log",
+                                        str(tmp_path / "p.npz")),
+                             stderr=subprocess.PIPE, text=True)
+    mav = ml.MAVLink(None, 1, 1)
+    seen_hb, states = False, []
+    try:
+        while len(states) < 2 or not seen_hb:
+            data, addr = sock.recvfrom(65535)
+            for m in ml.MAVLink(None).parse_buffer(data) or ():
+                if m.get_type() == "HEARTBEAT":
+                    seen_hb = True
+                    assert (m.type, m.get_srcComponent()) == (19, 25)
+                elif m.get_type() == "HIL_STATE_QUATERNION":
+                    states.append((time.monotonic(), m))
+        assert states[0][1].time_usec == 0 and states[1][1].time_usec == 0  # resent, unanswered
+        assert states[1][0] - states[0][0] >= 0.05
+        xi0 = flat_state(PATH.sigma(0.0), AF)
+        held = wire.hil_to_state(states[0][1], Home())
+        assert held[0:3] == pytest.approx(xi0[0:3], abs=0.01)
+        s0 = states[0][1]
+        assert 990 < np.linalg.norm([s0.xacc, s0.yacc, s0.zacc]) < 1010  # on the launcher: 1 g of reaction
+        controls = wire.input_to_controls(np.zeros(4), AF)
+        usec = 0
+        sock.settimeout(1.0)
+        for armed in (False, True, True, True):  # one held step, then the release and 3 steps
+            sock.sendto(mav.hil_actuator_controls_encode(usec, controls, 1 | (128 if armed else 0), 1)
+                        .pack(mav), addr)
+            nxt = None
+            while nxt is None:
+                try:
+                    data, _ = sock.recvfrom(65535)
+                except TimeoutError:
+                    break  # the plant stopped after its 3 steps
+                for x in ml.MAVLink(None).parse_buffer(data) or ():
+                    if x.get_type() == "HIL_STATE_QUATERNION" and x.time_usec > usec:
+                        nxt = x
+            if nxt is None:
+                break
+            assert nxt.time_usec == usec + 4000
+            usec = nxt.time_usec
+        assert usec == 12000
+        plant.wait(10)
+    finally:
+        if plant.poll() is None:
+            plant.kill()
+        sock.close()
+    assert plant.returncode == 0, plant.stderr.read()
+    log = np.load(tmp_path / "p.npz")
+    assert log["xi"].shape == (3, 12) and np.array_equal(log["xi"][0], log["launch_state"])

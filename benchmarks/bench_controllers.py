@@ -44,22 +44,24 @@ class Timed:
         return u
 
 
-def bench(name: str, path: str, duration: float, seed: int, rate: float, repeat: int) -> dict:
+def bench(name: str, path: str, duration: float, seed: int, rate: float, repeat: int,
+          hold: bool = True) -> dict:
     af = load_airframe()
     ref = get_path(path)
     try:
-        make_controller(name, ref, af, rate)
+        make_controller(name, ref, af, rate, hold_compensation=hold)
     except NotImplementedError as exc:
         return {"controller": name, "path": path, "status": f"not built: {exc}"}
     steps: list[int] = []
     rtf: list[float] = []
     diverged = None
     for _ in range(repeat):
-        timed = Timed(make_controller(name, ref, af, rate))
+        timed = Timed(make_controller(name, ref, af, rate, hold_compensation=hold))
         res = simulate(ref, timed, af, duration, seed, rate)
         steps.extend(timed.ns)
         diverged = diverged or res.diverged
-        res = simulate(ref, make_controller(name, ref, af, rate), af, duration, seed, rate)
+        res = simulate(ref, make_controller(name, ref, af, rate, hold_compensation=hold), af, duration,
+                       seed, rate)
         rtf.append(res.steps / rate / res.wall_s)
     us = np.array(steps) / 1e3
     return {
@@ -73,6 +75,7 @@ def bench(name: str, path: str, duration: float, seed: int, rate: float, repeat:
         "realtime_factor": max(rtf),
         "realtime_factor_median": statistics.median(rtf),
         "budget_us": 1e6 / rate,
+        "hold_compensation": hold,
     }
 
 
@@ -86,6 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rate", type=float, default=DEFAULT_CONTROL_RATE)
     ap.add_argument("--repeat", type=int, default=3, help="flights per controller (default 3)")
+    ap.add_argument("--no-hold-compensation", action="store_true",
+                    help="time the bare laws (default: as make_controller builds them, with the hold "
+                    "compensation of the feed-forward, one extra flat-input evaluation per step)")
     args = ap.parse_args(argv)
     names = [n for n in args.controllers.split(",") if n]
     for n in names:
@@ -101,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         path = args.path
         if n != "open-loop" and n not in ALLOCATION[path]:
             path = next(p for p, cs in ALLOCATION.items() if n in cs)
-        rows.append(bench(n, path, args.duration, args.seed, args.rate, args.repeat))
+        rows.append(bench(n, path, args.duration, args.seed, args.rate, args.repeat,
+                          not args.no_hold_compensation))
     print(f"{'controller':<16} {'path':<15} {'median us':>10} {'p99 us':>9} {'max us':>9} "
           f"{'RT factor':>10}  status")
     for r in rows:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
+
 from controller.base import Controller, HoldCompensation, OpenLoop, Reference
 from sitl.airframe import Airframe
 
@@ -30,35 +33,69 @@ def allocation_error(controller: str, path: str) -> str | None:
     return f"{controller} may not fly {path}: {SINGULAR_REASON[family]}; use --force to fly it anyway"
 
 
+# Tunable parameters of each law and their defaults (the paper's tuning, section IV-A(b)):
+# exposed to ground stations as MAVLink parameters and settable through ``make_controller``.
+_DFL_TUNABLES = {"q_xy": 1e3, "q_z": 1e6, "r": 1.0, "t_psi": 0.01}
+TUNABLES: dict[str, dict[str, float]] = {
+    "open-loop": {},
+    "csfl": {"t_p": 1.0, "t_q": 0.1},
+    "psi-dfl-nim": dict(_DFL_TUNABLES),
+    "psi-dfl-rim": {**_DFL_TUNABLES, "alpha": 100.0},
+    "theta-dfl-nim": dict(_DFL_TUNABLES),
+    "theta-dfl-rim": {**_DFL_TUNABLES, "alpha": 100.0},
+}
+
+
 def make_controller(
     name: str,
     reference: Reference,
     airframe: Airframe,
     control_rate: float,
     hold_compensation: bool = True,
+    params: Mapping[str, float] | None = None,
 ) -> Controller:
     """Build the named controller for ``reference`` with the controller-side ``airframe``.
 
-    With ``hold_compensation`` (the default) the feed-forward's drift over each hold interval
-    is compensated (``controller.base.HoldCompensation``).
+    ``params`` overrides entries of ``TUNABLES[name]`` (an unknown or non-positive one is a
+    ValueError naming the valid ones). With ``hold_compensation`` (the default) the
+    feed-forward's drift over each hold interval is compensated
+    (``controller.base.HoldCompensation``).
     """
-    law = build_law(name, reference, airframe, control_rate)
+    law = build_law(name, reference, airframe, control_rate, params)
     if not hold_compensation:
         return law
     return HoldCompensation(law, reference, airframe, control_rate)
 
 
-def build_law(name: str, reference: Reference, airframe: Airframe, control_rate: float) -> Controller:
+def _resolve(name: str, params: Mapping[str, float] | None) -> dict[str, float]:
+    if name not in TUNABLES:
+        raise KeyError(f"unknown controller {name!r}; choose one of: {', '.join(CONTROLLER_NAMES)}")
+    values = dict(TUNABLES[name])
+    for key, val in (params or {}).items():
+        if key not in values:
+            valid = ", ".join(values) or "none"
+            raise ValueError(f"{name} has no parameter {key!r} (its parameters: {valid})")
+        val = float(val)
+        if not (math.isfinite(val) and val > 0):
+            raise ValueError(f"{name} parameter {key} must be a positive number, got {val}")
+        values[key] = val
+    return values
+
+
+def build_law(name: str, reference: Reference, airframe: Airframe, control_rate: float,
+              params: Mapping[str, float] | None = None) -> Controller:
     """The named control law itself, evaluated at the sampling instants."""
+    p = _resolve(name, params)
     if name == "open-loop":
         return OpenLoop(reference, airframe)
     if name == "csfl":
         from controller.csfl import CSFL
 
-        return CSFL(reference, airframe, control_rate)
-    if name in ("psi-dfl-nim", "psi-dfl-rim", "theta-dfl-nim", "theta-dfl-rim"):
-        from controller.dfl import DFL
+        return CSFL(reference, airframe, control_rate, t_p=p["t_p"], t_q=p["t_q"])
+    from controller.dfl import DFL
+    from controller.gains import DFLGains
 
-        inverse, _, method = name.split("-")
-        return DFL(reference, airframe, control_rate, inverse, method)
-    raise KeyError(f"unknown controller {name!r}; choose one of: {', '.join(CONTROLLER_NAMES)}")
+    inverse, _, method = name.split("-")
+    gains = DFLGains.paper(control_rate, q_xy=p["q_xy"], q_z=p["q_z"], r=p["r"], t_psi=p["t_psi"])
+    return DFL(reference, airframe, control_rate, inverse, method,
+               alpha=p.get("alpha", 100.0), gains=gains)

@@ -15,12 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.base import Reference
 from controller.registry import CONTROLLER_NAMES, allocation_error
 from mavlink_bridge.link import LinkError, parse_url
-from mavlink_bridge.missionfile import path_items, read_wpl, write_wpl
+from mavlink_bridge.missionfile import path_items, read_wpl, write_plan, write_wpl
 from missions.items import MissionError
 from missions.paths import DEFAULT_PATH, PATH_NAMES, get_path
-from sitl.airframe import load_airframe
+from sitl.airframe import Airframe, load_airframe
 from sitl.cliutil import UsageError, positive, seed_arg
 from sitl.geodesy import Home
 from sitl.plant import DEFAULT_PHYSICS_RATE
@@ -223,7 +224,7 @@ def _check(procs: dict[str, subprocess.Popen], errs: dict[str, Path]) -> None:
             raise ChildDied(f"the {name} process exited with code {p.returncode}: {_tail(errs[name])}")
 
 
-def summarize(log: Path, reference, airframe, rate: float, duration: float | None,
+def summarize(log: Path, reference: Reference, airframe: Airframe, rate: float, duration: float | None,
               controller_stats: dict | None) -> dict:
     from controller.flat import flat_state
 
@@ -277,6 +278,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         items = path_items(ref, args.home, args.waypoints, duration)
         mission_file = log_dir / "mission.waypoints"
         write_wpl(mission_file, items)
+        write_plan(log_dir / "mission.plan", items, args.home)
     common = ["--rate", repr(args.rate), "--home", f"{args.home.lat},{args.home.lon},{args.home.alt}"]
     if args.airframe:
         common += ["--airframe", str(args.airframe)]
@@ -318,6 +320,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
                   f"(pid {procs['controller'].pid}) running in real time (x{realtime:g}); "
                   f"ground stations: {args.gcs_url} (QGroundControl), {args.api_url} (MAVSDK). "
                   "Ctrl-C to stop.", flush=True)
+            print(f"tailsitter launch: mission files for the ground station: {mission_file}"
+                  + (f", {log_dir / 'mission.plan'}" if args.mission is None else ""), flush=True)
             while True:
                 _check(procs, errs)
                 time.sleep(0.2)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -44,7 +46,8 @@ class GroundStation:
             ml = mavutil.mavlink
             self.mav.heartbeat_send(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
-    def recv(self, types: str | tuple[str, ...] | None = None, timeout: float = 1.0, cond=None):
+    def recv(self, types: str | tuple[str, ...] | None = None, timeout: float = 1.0,
+             cond: Callable[[Any], bool] | None = None) -> Any:
         """The next message of ``types`` (and ``cond``) within ``timeout`` s, or None."""
         if isinstance(types, str):
             types = (types,)
@@ -64,7 +67,13 @@ class GroundStation:
             if (types is None or kind in types) and (cond is None or cond(m)):
                 return m
 
-    def wait_heartbeat(self, timeout: float = 10.0):
+    def drain(self, seconds: float) -> None:
+        """Read (and remember) everything that arrives for ``seconds``."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.recv(None, max(0.01, deadline - time.monotonic()))
+
+    def wait_heartbeat(self, timeout: float = 10.0) -> Any:
         m = self.recv("HEARTBEAT", timeout, cond=lambda m: m.get_srcComponent() == self.tc)
         if m is None:
             raise GcsError(f"no autopilot heartbeat within {timeout} s")
@@ -133,7 +142,7 @@ class GroundStation:
             raise GcsError(f"no PARAM_VALUE for {name}")
         return m.param_value
 
-    def wait_mission_state(self, state: int, timeout: float):
+    def wait_mission_state(self, state: int, timeout: float) -> Any:
         m = self.recv("MISSION_CURRENT", timeout, cond=lambda m: m.mission_state == state)
         if m is None:
             raise GcsError(f"mission_state {state} not reached within {timeout} s")

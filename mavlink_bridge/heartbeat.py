@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from pymavlink.dialects.v20 import common as mavlink
+
 if TYPE_CHECKING:
     from mavlink_bridge.node import Autopilot
 
@@ -50,7 +52,7 @@ class HeartbeatService:
         self.ap = ap
         self.next_due = 0.0
 
-    def message(self, now: float):
+    def message(self, now: float) -> mavlink.MAVLink_heartbeat_message:
         ap = self.ap
         return ap.mav.heartbeat_encode(
             MAV_TYPE_TAILSITTER_DUOROTOR, MAV_AUTOPILOT_GENERIC, base_mode(ap),

@@ -6,6 +6,8 @@ waypoint, not home). The default mission of ``tailsitter launch`` samples an ana
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -61,3 +63,24 @@ def read_wpl(path: Path) -> list[MissionItem]:
         except ValueError as exc:
             raise MissionError(None, f"{path}:{lineno}: {exc}") from None
     return items
+
+
+def write_plan(path: Path, items: list[MissionItem], home: Home, cruise_speed: float = 16.0) -> None:
+    """The mission as a QGroundControl ``.plan`` (File -> Open in QGC's Plan view, then Upload)."""
+    def num(v: float) -> float | None:
+        return None if math.isnan(v) else v
+
+    plan = {
+        "fileType": "Plan", "version": 1, "groundStation": "QGroundControl",
+        "mission": {
+            "version": 2, "firmwareType": 0, "vehicleType": 19, "cruiseSpeed": cruise_speed,
+            "hoverSpeed": 5, "plannedHomePosition": [home.lat, home.lon, home.alt],
+            "items": [{"type": "SimpleItem", "command": it.command, "frame": it.frame,
+                       "params": [num(it.param1), num(it.param2), num(it.param3), num(it.param4),
+                                  it.x * 1e-7, it.y * 1e-7, it.z],
+                       "autoContinue": bool(it.autocontinue), "doJumpId": it.seq + 1} for it in items],
+        },
+        "geoFence": {"version": 2, "circles": [], "polygons": []},
+        "rallyPoints": {"version": 2, "points": []},
+    }
+    path.write_text(json.dumps(plan, indent=2) + "\n")

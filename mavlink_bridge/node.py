@@ -12,6 +12,7 @@ a mission stored; the first state answered then is the release, t = 0 of the ref
 
 from __future__ import annotations
 
+import inspect
 import json
 import select
 import signal
@@ -48,6 +49,8 @@ STREAM_PARAMS = (  # name, default Hz
     ("SR_ATT_HZ", 10.0), ("SR_POS_HZ", 10.0), ("SR_GPS_HZ", 5.0), ("SR_SYS_HZ", 1.0),
     ("SR_HOME_HZ", 0.5), ("SR_EXT_HZ", 1.0), ("SR_TGT_HZ", 10.0), ("SR_MIS_HZ", 1.0),
 )
+
+_MAKE_CONTROLLER_ARGS = frozenset(inspect.signature(make_controller).parameters)
 
 try:  # the mission -> reference builder (missions/reference.py)
     from missions.reference import build_reference
@@ -122,7 +125,7 @@ class Autopilot:
             try:
                 make_controller(name, get_path(PATH_NAMES[0]), self.controller_airframe,
                                 self.cfg.control_rate)
-            except NotImplementedError as exc:
+            except Exception as exc:  # noqa: BLE001 - any reason it cannot be built refuses the value
                 return str(exc)
             return None
 
@@ -139,7 +142,15 @@ class Autopilot:
                       f"{i + 1} {n}" for i, n in enumerate(PATH_NAMES))),
             Param("FLT_DURATION", float(self.cfg.duration or 0.0), 0, 3600, False,
                   "flight length, s (0: the reference's own)"),
-        ] + [Param(n, v, 0, 50, False, "stream rate, Hz (0 off)") for n, v in STREAM_PARAMS]
+        ] + ([Param("CTRL_HOLDCOMP", 1.0, 0, 1, True, "feed-forward hold compensation (1 on, 0 off)")]
+             if "hold_compensation" in _MAKE_CONTROLLER_ARGS else []) + [
+            Param(n, v, 0, 50, False, "stream rate, Hz (0 off)") for n, v in STREAM_PARAMS]
+
+    def _controller_options(self) -> dict:
+        """Keyword options of make_controller that are parameters here (those it accepts)."""
+        if "hold_compensation" in _MAKE_CONTROLLER_ARGS:
+            return {"hold_compensation": bool(self.params.get("CTRL_HOLDCOMP"))}
+        return {}
 
     @property
     def controller_name(self) -> str:
@@ -304,7 +315,8 @@ class Autopilot:
             return None
         name = self.controller_name
         try:
-            ctrl = make_controller(name, ref, self.controller_airframe, self.cfg.control_rate)
+            ctrl = make_controller(name, ref, self.controller_airframe, self.cfg.control_rate,
+                                   **self._controller_options())
         except (NotImplementedError, KeyError, ValueError) as exc:
             self.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Controller {name}: {exc}"[:200])
             self.set_armed(False)

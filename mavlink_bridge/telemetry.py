@@ -88,7 +88,7 @@ class TelemetryService:
                         self.ap.broadcast(msg)
 
     # -- builders ---------------------------------------------------------------------------
-    def build(self, msg_id: int, now: float):
+    def build(self, msg_id: int, now: float) -> mavlink.MAVLink_message | None:
         ap, mav = self.ap, self.ap.mav
         hil = ap.hil.last_msg
         boot_ms = ap.boot_ms(now)

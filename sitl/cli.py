@@ -19,7 +19,12 @@ from sitl.plant import DEFAULT_PHYSICS_RATE
 from sitl.simulate import CSV_COLUMNS, DEFAULT_CONTROL_RATE, SimResult, simulate
 
 # Modules that add subcommands through ``register(subparsers)`` (see sitl/cliutil.py).
-SUBCOMMAND_MODULES: tuple[str, ...] = ("sitl.experiment_cli", "mavlink_bridge.cli", "missions.cli")
+SUBCOMMAND_MODULES: tuple[str, ...] = (
+    "sitl.experiment_cli",
+    "mavlink_bridge.cli",
+    "missions.cli",
+)
+SUBCOMMAND_MODULES += ("missions.regress_cli",)
 
 
 def build_parser() -> argparse.ArgumentParser:

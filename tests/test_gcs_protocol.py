@@ -15,7 +15,7 @@ from mavlink_bridge.missionfile import path_items
 from mavlink_bridge.testing import Rig
 from missions.items import MissionItem
 from missions.paths import get_path
-from sitl.geodesy import Home
+from sitl.geodesy import Home, geodetic_to_ned
 
 ITEMS = path_items(get_path("ascending-turn"), Home(), 4)
 
@@ -66,6 +66,11 @@ def test_telemetry_streams(gcs):
     assert abs(gp.lat - Home().lat * 1e7) < 20000 and abs(gp.lon - Home().lon * 1e7) < 20000  # ~2 km
     assert seen["GPS_RAW_INT"].fix_type == 3
     assert seen["HOME_POSITION"].latitude == round(Home().lat * 1e7)
+    lp = gcs.recv("LOCAL_POSITION_NED", 2.0)  # the same point as GLOBAL_POSITION_INT (held still)
+    gp = gcs.recv("GLOBAL_POSITION_INT", 2.0)
+    north, east, down = geodetic_to_ned(gp.lat * 1e-7, gp.lon * 1e-7, gp.alt * 1e-3, Home())
+    assert (lp.x, lp.y, lp.z) == pytest.approx((north, east, down), abs=0.05)
+    assert gp.relative_alt == pytest.approx(-1000 * lp.z, abs=50)
 
 
 def test_request_message_and_interval(gcs):
@@ -74,8 +79,7 @@ def test_request_message_and_interval(gcs):
     assert av.capabilities & ml.MAV_PROTOCOL_CAPABILITY_MISSION_INT
     assert av.capabilities & ml.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     assert gcs.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_ATTITUDE, -1) == 0
-    time.sleep(0.3)
-    gcs.recv(None, 0.2)
+    gcs.drain(0.3)  # what was already on its way
     assert gcs.recv("ATTITUDE", 0.6) is None  # stream off
     assert gcs.command(ml.MAV_CMD_SET_MESSAGE_INTERVAL, ml.MAVLINK_MSG_ID_ATTITUDE, 0) == 0
     assert gcs.recv("ATTITUDE", 1.0) is not None  # back to its default rate
@@ -149,6 +153,10 @@ def test_parameters(gcs):
     assert {"CTRL_TYPE", "CTRL_RATE", "MIS_PATH", "FLT_DURATION", "SR_ATT_HZ"} <= set(params)
     assert params["CTRL_RATE"] == 250.0
     assert gcs.set_param("SR_GPS_HZ", 2.0) == 2.0
+    if "CTRL_HOLDCOMP" in params:
+        assert gcs.set_param("CTRL_HOLDCOMP", 0.0) == 0.0
+        assert gcs.set_param("CTRL_HOLDCOMP", 0.5) == 0.0  # not a whole number: refused
+        assert gcs.set_param("CTRL_HOLDCOMP", 1.0) == 1.0
     assert gcs.set_param("CTRL_TYPE", 99.0) == params["CTRL_TYPE"]  # out of range: refused
     assert gcs.set_param("CTRL_RATE", 100.0) == 250.0
     assert gcs.recv("STATUSTEXT", 1.0) is not None or gcs.statustexts

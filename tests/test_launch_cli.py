@@ -36,6 +36,8 @@ def test_scripted_launch_flies_and_summarises(tmp_path):
     assert s["plant"]["steps_per_s"] > 0 and s["plant"]["rtt_p99_us"] > 0
     assert s["controller"]["complete"] and s["controller"]["mission"]["uploads"] == 1
     assert (tmp_path / "plant.npz").exists() and (tmp_path / "mission.waypoints").exists()
+    plan = json.loads((tmp_path / "mission.plan").read_text())
+    assert plan["fileType"] == "Plan" and len(plan["mission"]["items"]) == 5
 
 
 def test_human_summary(tmp_path):

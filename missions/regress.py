@@ -1,0 +1,695 @@
+"""Scripted mission regressions: fly each mission with each allocated controller, check the tracking.
+
+For every (mission, controller) case: start ``tailsitter controller`` and ``tailsitter sitl`` in
+lockstep on free UDP ports, upload the mission over MAVLink as a ground station does (MISSION_COUNT,
+MISSION_REQUEST_INT -> MISSION_ITEM_INT, MISSION_ACK), arm (COMMAND_LONG 400), start it
+(MAV_CMD_MISSION_START 300, or DO_SET_MODE 176 to PX4 Auto/Mission), wait for MISSION_CURRENT
+``mission_state`` COMPLETE (or MISSION_ITEM_REACHED of the last item), stop both, and measure the
+tracking from the plant's log against the mission's reference (docs/conventions.md, "Tracking
+error"). The measured numbers are compared with bounds stored beside the missions
+(``missions/files/bounds.toml``, docs/regress.md).
+
+Only the processes' command lines and the MAVLink wire are used: nothing of the bridge is imported
+except ``mavlink_bridge.testing.free_udp_ports``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+import xml.etree.ElementTree as ET
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from controller.flat import flat_state
+from controller.registry import ALLOCATION, CONTROLLER_NAMES, allocation_error
+from missions.items import MissionError, MissionItem
+from missions.paths import PATH_NAMES
+from missions.plan_io import Mission, MissionFileError, read_mission
+from missions.reference import MissionReference, build_reference
+from sitl.airframe import Airframe, load_airframe
+from sitl.simulate import DEFAULT_CONTROL_RATE, tracking_mse
+
+FILES_DIR = Path(__file__).resolve().parent / "files"
+DEFAULT_BOUNDS = FILES_DIR / "bounds.toml"
+DEFAULT_MARGIN = 3.0
+DEFAULT_TIMEOUT = 120.0  # s of wall time per flight, start to end
+MSE_KEYS = ("mse_p", "mse_v", "mse_q", "mse_omega")
+ERROR_KEYS = ("max_position_error", "final_position_error")
+METRICS = MSE_KEYS + ERROR_KEYS + ("dropped_steps",)
+UNITS = {"mse_p": "m^2", "mse_v": "(m/s)^2", "mse_q": "rad^2", "mse_omega": "(rad/s)^2",
+         "max_position_error": "m", "final_position_error": "m", "dropped_steps": "steps"}
+START_COMMANDS = ("mission-start", "set-mode")
+GCS_SYSID, GCS_COMPID = 255, 190  # a ground station's ids (QGroundControl's)
+AUTOPILOT_SYSID, AUTOPILOT_COMPID = 1, 1
+
+
+class RegressError(Exception):
+    """Bad regression input (a mission file, a bounds file, a selection): one line, exit 2."""
+
+
+class FlightError(RuntimeError):
+    """A case that could not be flown to its end: the one-line reason."""
+
+
+# -- missions and cases ----------------------------------------------------------------------------
+def shipped_missions(suffix: str = ".plan") -> list[Path]:
+    """The shipped missions in one format (default the QGroundControl ``.plan`` files)."""
+    return sorted(p for p in FILES_DIR.iterdir() if p.suffix == suffix)
+
+
+def resolve_mission(arg: str | Path) -> Path:
+    """A mission file argument: a path, or the name of a shipped mission (``landing``)."""
+    p = Path(arg)
+    if p.exists() or p.suffix:
+        return p
+    shipped = FILES_DIR / f"{p.name}.plan"
+    return shipped if shipped.exists() else p
+
+
+@dataclass(frozen=True)
+class LoadedMission:
+    file: Path
+    key: str  # the bounds key: the file's stem (both formats of a mission share it)
+    mission: Mission
+    reference: MissionReference
+
+    @property
+    def items(self) -> list[MissionItem]:
+        return self.mission.items
+
+
+def load_mission(file: Path, airframe: Airframe) -> LoadedMission:
+    """Read a ``.plan`` / ``.waypoints`` file and build its reference; ``RegressError`` if bad."""
+    if not file.is_file():
+        raise RegressError(f"{file}: no such mission file")
+    try:
+        mission = read_mission(file)
+        ref = build_reference(mission.items, mission.home, airframe)
+    except MissionFileError as exc:
+        raise RegressError(str(exc)) from None
+    except MissionError as exc:
+        raise RegressError(f"{file}: {exc}") from None
+    return LoadedMission(file, file.stem, mission, ref)
+
+
+@dataclass(frozen=True)
+class Case:
+    mission: LoadedMission
+    controller: str
+    path: str | None  # the paper path the mission flies (table III), when known
+
+    @property
+    def name(self) -> str:
+        return f"{self.mission.file.name}/{self.controller}"
+
+    @property
+    def slug(self) -> str:
+        return f"{self.mission.file.name.replace('.', '-')}-{self.controller}"
+
+
+def mission_path(key: str, bounds: Bounds) -> str | None:
+    """The paper path a mission flies: ``path`` in its bounds table, else its name if it is one."""
+    entry = bounds.missions.get(key, {})
+    if isinstance(entry.get("path"), str):
+        return entry["path"]
+    return key if key in PATH_NAMES else None
+
+
+def plan_cases(missions: list[LoadedMission], controllers: list[str] | None, bounds: Bounds) -> list[Case]:
+    """Each mission with each controller table III allocates to its path (``controllers``:
+    restrict to these; for a mission whose path is unknown they are flown as given)."""
+    cases: list[Case] = []
+    for m in missions:
+        path = mission_path(m.key, bounds)
+        if path is None:
+            if not controllers:
+                raise RegressError(
+                    f"{m.file}: cannot tell which paper path it flies (table III allocates controllers "
+                    f"by path): name it after one ({', '.join(PATH_NAMES)}), set path = \"...\" in "
+                    f"[missions.{m.key}] of the bounds file, or pass --controllers")
+            chosen = list(controllers)
+        elif controllers:
+            chosen = [c for c in controllers if allocation_error(c, path) is None]
+        else:
+            chosen = list(ALLOCATION[path])
+        cases += [Case(m, c, path) for c in chosen]
+    if not cases:
+        raise RegressError("no (mission, controller) pair to fly: table III allocates none of "
+                           f"{', '.join(controllers or [])} to the missions given")
+    return cases
+
+
+# -- bounds ----------------------------------------------------------------------------------------
+@dataclass
+class Bounds:
+    """The bounds file: ``[settings]`` and ``[missions.KEY]`` (``path``) with ``[missions.KEY.CTRL]``
+    tables of metric = upper bound (and ``measured`` = the numbers they were derived from)."""
+
+    file: Path
+    settings: dict = field(default_factory=dict)
+    missions: dict[str, dict] = field(default_factory=dict)
+
+    def case(self, key: str, controller: str) -> dict | None:
+        entry = self.missions.get(key, {}).get(controller)
+        return entry if isinstance(entry, dict) else None
+
+
+def load_bounds(file: Path, must_exist: bool = True) -> Bounds:
+    if not file.exists():
+        if must_exist:
+            raise RegressError(f"--bounds {file}: no such file (create it with --update-bounds)")
+        return Bounds(file)
+    try:
+        data = tomllib.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise RegressError(f"--bounds {file}: {exc}") from None
+    unknown = set(data) - {"settings", "missions"}
+    if unknown:
+        raise RegressError(f"--bounds {file}: unknown top-level key(s) {', '.join(sorted(unknown))}")
+    missions = data.get("missions", {})
+    for key, entry in missions.items():
+        if not isinstance(entry, dict):
+            raise RegressError(f"--bounds {file}: missions.{key} must be a table")
+        for name, val in entry.items():
+            if name == "path":
+                if val not in PATH_NAMES:
+                    raise RegressError(f"--bounds {file}: missions.{key}.path = {val!r} is not one of "
+                                       f"{', '.join(PATH_NAMES)}")
+                continue
+            if name not in CONTROLLER_NAMES or not isinstance(val, dict):
+                raise RegressError(f"--bounds {file}: missions.{key}.{name}: expected path = \"...\" or a "
+                                   f"table named after a controller ({', '.join(CONTROLLER_NAMES)})")
+            for metric, bound in val.items():
+                if metric == "measured":
+                    continue
+                if metric not in METRICS:
+                    raise RegressError(f"--bounds {file}: missions.{key}.{name}.{metric}: unknown metric "
+                                       f"(use {', '.join(METRICS)})")
+                if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not bound >= 0:
+                    raise RegressError(f"--bounds {file}: missions.{key}.{name}.{metric} = {bound!r} must "
+                                       "be a number >= 0")
+    return Bounds(file, data.get("settings", {}), missions)
+
+
+def bound_from(measured: float, margin: float) -> float:
+    """``measured * margin`` rounded up to two significant digits (0 stays 0)."""
+    x = measured * margin
+    if x <= 0:
+        return 0.0
+    step = 10.0 ** (math.floor(math.log10(x)) - 1)
+    return float(f"{math.ceil(x / step - 1e-9) * step:.2g}")
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def bounds_text(bounds: Bounds, command: str) -> str:
+    lines = [
+        "# Tracking bounds of `tailsitter regress` (docs/regress.md). One table per mission (the file's",
+        "# stem, shared by its .plan and .waypoints) and controller: metric = upper bound; `measured` =",
+        "# the lockstep run the bound was derived from (bound = measured x margin, rounded up to 2",
+        "# significant digits). MSE per docs/conventions.md over the mission's N = duration x rate steps.",
+        f"# Written by: {command}",
+        "",
+        "[settings]",
+    ]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in bounds.settings.items()]
+    for key in sorted(bounds.missions):
+        entry = bounds.missions[key]
+        lines += ["", f"[missions.{key}]"]
+        if "path" in entry:
+            lines.append(f"path = {_toml_value(entry['path'])}")
+        for ctrl in CONTROLLER_NAMES:
+            if ctrl not in entry:
+                continue
+            lines += ["", f"[missions.{key}.{ctrl}]"]
+            for k, v in entry[ctrl].items():
+                lines.append(f"{k} = {_toml_value(v)}")
+    return "\n".join(lines) + "\n"
+
+
+def update_bounds(bounds: Bounds, results: list[Result], margin: float, settings: dict) -> Bounds:
+    """Bounds for every flown case from its measured numbers (other entries kept)."""
+    missions = {k: dict(v) for k, v in bounds.missions.items()}
+    for r in results:
+        if r.metrics is None:
+            continue
+        key = r.case.mission.key
+        entry = missions.setdefault(key, {})
+        if r.case.path is not None:
+            entry["path"] = r.case.path
+        entry[r.case.controller] = {
+            **{m: bound_from(r.metrics[m], margin) for m in MSE_KEYS + ERROR_KEYS},
+            "dropped_steps": int(bound_from(r.metrics["dropped_steps"], margin)),
+            "measured": {m: (float(f"{r.metrics[m]:.6g}") if m != "dropped_steps" else int(r.metrics[m]))
+                         for m in METRICS},
+        }
+    return Bounds(bounds.file, {**settings, "margin": margin}, missions)
+
+
+# -- the flight ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Settings:
+    airframe: str | None = None
+    control_rate: float = DEFAULT_CONTROL_RATE
+    seed: int | None = 0  # None: --no-noise
+    timeout: float = DEFAULT_TIMEOUT
+    start: str = "mission-start"
+    log_dir: Path = Path("runs")
+    keep_logs: bool = True
+
+    def as_dict(self) -> dict:
+        return {"airframe": self.airframe or "ux5", "control_rate": self.control_rate,
+                "noise": self.seed is not None, **({"seed": self.seed} if self.seed is not None else {})}
+
+
+@dataclass
+class Result:
+    case: Case
+    status: str = "error"  # passed, failed (a bound breached), error (not flown to the end)
+    reason: str | None = None
+    metrics: dict[str, float] | None = None
+    breaches: list[str] = field(default_factory=list)
+    facts: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"mission": str(self.case.mission.file), "key": self.case.mission.key,
+                "path": self.case.path, "controller": self.case.controller, "name": self.case.name,
+                "status": self.status, "reason": self.reason, "metrics": self.metrics,
+                "breaches": self.breaches, "facts": self.facts, "wall_s": self.wall_s}
+
+
+def _pdeathsig() -> None:  # the children die with us even if we are killed outright
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` free UDP ports on 127.0.0.1 (never the defaults 14550, 14540, 4560)."""
+    from mavlink_bridge.testing import free_udp_ports
+
+    while True:
+        ports = free_udp_ports(n)
+        if not {14550, 14540, 4560} & set(ports):
+            return ports
+
+
+def write_plant_mission(path: Path, items: list[MissionItem]) -> None:
+    """The mission for ``tailsitter sitl --mission``: QGC WPL 110, row i = item seq i (the plant's
+    reading, mavlink_bridge/missionfile.py; no home row), latitude/longitude as degE7 exactly."""
+    lines = ["QGC WPL 110"]
+    for it in items:
+        lines.append("\t".join(str(v) for v in (
+            it.seq, it.current, it.frame, it.command, repr(it.param1), repr(it.param2), repr(it.param3),
+            repr(it.param4), f"{it.x * 1e-7:.7f}", f"{it.y * 1e-7:.7f}", repr(it.z), it.autocontinue)))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _enum_name(enum: str, value: int) -> str:
+    entry = mavlink.enums.get(enum, {}).get(value)
+    return f"{entry.name} ({value})" if entry is not None else str(value)
+
+
+class GroundStation:
+    """The ground-station side of one flight: listens where the controller's GCS stream goes."""
+
+    def __init__(self, port: int) -> None:
+        os.environ["MAVLINK20"] = "1"  # before mavutil is imported: MAVLink 2 framing
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=GCS_SYSID,
+                                               source_component=GCS_COMPID, dialect="common")
+        self.mav = self.conn.mav
+        self.statustexts: list[str] = []
+        self.reached: list[int] = []
+        self.mission_states: list[int] = []
+        self._next_hb = 0.0
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def recv(self, want: Callable[[object], bool], timeout: float, alive: Callable[[], None]):
+        """The first message ``want`` accepts within ``timeout`` s (None), calling ``alive()``
+        (which raises if a process died) between reads; heartbeats at 1 Hz."""
+        deadline = time.monotonic() + timeout
+        while True:
+            now = time.monotonic()
+            if now >= self._next_hb:
+                self._next_hb = now + 1.0
+                self.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
+                                        0, 0, 0)
+            if now >= deadline:
+                return None
+            m = self.conn.recv_match(blocking=True, timeout=min(0.1, deadline - now))
+            if m is None:
+                alive()
+                continue
+            kind = m.get_type()
+            if kind == "STATUSTEXT":
+                self.statustexts.append(m.text)
+            elif kind == "MISSION_ITEM_REACHED":
+                self.reached.append(m.seq)
+            elif kind == "MISSION_CURRENT":
+                self.mission_states.append(m.mission_state)
+            if m.get_srcSystem() == AUTOPILOT_SYSID and m.get_srcComponent() == AUTOPILOT_COMPID and want(m):
+                return m
+
+    def last_text(self) -> str:
+        return f" ({' | '.join(self.statustexts[-2:])})" if self.statustexts else ""
+
+    def upload(self, items: list[MissionItem], alive: Callable[[], None], timeout: float = 5.0) -> None:
+        """MISSION_COUNT, answer each MISSION_REQUEST_INT with MISSION_ITEM_INT, MISSION_ACK accepted."""
+        n = len(items)
+        sent: set[int] = set()
+
+        def want(m) -> bool:
+            return m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") and \
+                getattr(m, "target_system", GCS_SYSID) in (0, GCS_SYSID)
+
+        self.mav.mission_count_send(AUTOPILOT_SYSID, AUTOPILOT_COMPID, n, 0)
+        while True:
+            m = self.recv(want, timeout, alive)
+            if m is None:
+                what = f"after item {max(sent)}" if sent else "to MISSION_COUNT"
+                raise FlightError(f"mission upload: no answer {what} within {timeout:g} s")
+            kind = m.get_type()
+            if kind == "MISSION_ACK":
+                if m.type != mavlink.MAV_MISSION_ACCEPTED:
+                    raise FlightError(f"mission upload refused: MISSION_ACK "
+                                      f"{_enum_name('MAV_MISSION_RESULT', m.type)}{self.last_text()}")
+                if len(sent) != n:
+                    raise FlightError(f"mission upload: MISSION_ACK accepted after {len(sent)} of {n} items")
+                return
+            if kind == "MISSION_REQUEST":
+                raise FlightError(f"mission upload: the autopilot asked for item {m.seq} with "
+                                  "MISSION_REQUEST, not MISSION_REQUEST_INT")
+            if not 0 <= m.seq < n:
+                raise FlightError(f"mission upload: the autopilot asked for item {m.seq} of {n}")
+            d = items[m.seq].as_dict()
+            d["mission_type"] = 0
+            self.mav.mission_item_int_send(AUTOPILOT_SYSID, AUTOPILOT_COMPID, **d)
+            sent.add(m.seq)
+
+    def command(self, command: int, params: tuple[float, ...], alive: Callable[[], None],
+                timeout: float = 2.0) -> int:
+        """COMMAND_LONG ``command``; its COMMAND_ACK result (resent up to 3 times)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        for confirmation in range(3):
+            self.mav.command_long_send(AUTOPILOT_SYSID, AUTOPILOT_COMPID, command, confirmation, *p)
+            ack = self.recv(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout, alive)
+            if ack is not None:
+                return int(ack.result)
+        raise FlightError(f"no COMMAND_ACK for {_enum_name('MAV_CMD', command)} after 3 tries")
+
+
+def _tail(path: Path, n: int = 2) -> str:
+    try:
+        lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return " | ".join(lines[-n:])
+
+
+def _stop(procs: list[subprocess.Popen], timeout: float = 10.0) -> None:
+    for p in procs:  # in order: the plant first, so it writes its log while the link is up
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def fly(case: Case, settings: Settings) -> Result:
+    """Fly one case end to end over MAVLink; the result carries the metrics (not yet checked)."""
+    t_start = time.monotonic()
+    res = Result(case)
+    run_dir = settings.log_dir / case.slug
+    run_dir.mkdir(parents=True, exist_ok=True)
+    res.facts["log_dir"] = str(run_dir)
+    try:
+        _fly(case, settings, run_dir, res)
+    except FlightError as exc:
+        res.status, res.reason = "error", str(exc)
+    res.wall_s = time.monotonic() - t_start
+    return res
+
+
+def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
+    m = case.mission
+    home = m.mission.home
+    plant_mission = run_dir / "mission.waypoints"
+    write_plant_mission(plant_mission, m.items)
+    hil, gcs_port, api_port = free_ports(3)
+    common = ["--rate", repr(settings.control_rate), "--home", f"{home.lat!r},{home.lon!r},{home.alt!r}"]
+    if settings.airframe:
+        common += ["--airframe", settings.airframe]
+    ctrl_argv = ["controller", *common, "--controller", case.controller,
+                 "--hil-url", f"udpin:127.0.0.1:{hil}", "--gcs-url", f"udpout:127.0.0.1:{gcs_port}",
+                 "--api-url", f"udpout:127.0.0.1:{api_port}", "--stats", str(run_dir / "controller.json")]
+    plant_argv = ["sitl", *common, "--mission", str(plant_mission), "--url", f"udpout:127.0.0.1:{hil}",
+                  "--log", str(run_dir / "plant.npz")]
+    plant_argv += ["--no-noise"] if settings.seed is None else ["--seed", str(settings.seed)]
+    res.facts["commands"] = [" ".join(["tailsitter", *a]) for a in (ctrl_argv, plant_argv)]
+    env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
+    errs = {"controller": run_dir / "controller.err", "plant": run_dir / "plant.err"}
+    procs: dict[str, subprocess.Popen] = {}
+    try:
+        gcs = GroundStation(gcs_port)
+    except OSError as exc:
+        raise FlightError(f"cannot listen on UDP 127.0.0.1:{gcs_port}: {exc}") from None
+    deadline = time.monotonic() + settings.timeout
+
+    def alive() -> None:
+        for name, p in procs.items():
+            if p.poll() is not None:
+                raise FlightError(f"the {name} process exited with code {p.returncode}: {_tail(errs[name])}")
+        if time.monotonic() > deadline:
+            raise FlightError(f"not finished within the {settings.timeout:g} s wall-time timeout "
+                              f"(mission items reached: {len(gcs.reached)} of {len(m.items)})")
+
+    def left() -> float:
+        return max(0.1, deadline - time.monotonic())
+
+    try:
+        for name, argv in (("controller", ctrl_argv), ("plant", plant_argv)):
+            with errs[name].open("w") as err:
+                procs[name] = subprocess.Popen([sys.executable, "-m", "sitl.cli", *argv], env=env,
+                                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                               stderr=err, preexec_fn=_pdeathsig)
+        hb = gcs.recv(lambda msg: msg.get_type() == "HEARTBEAT", min(15.0, left()), alive)
+        if hb is None:
+            alive()
+            raise FlightError("no autopilot HEARTBEAT within 15 s")
+        gcs.upload(m.items, alive)
+        while True:  # arming is denied until the plant's states arrive
+            result = gcs.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), alive)
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                break
+            gcs.recv(lambda msg: False, 0.2, alive)  # wait, reading what arrives
+            if time.monotonic() > deadline - 0.3:
+                raise FlightError(f"arming refused: {_enum_name('MAV_RESULT', result)}{gcs.last_text()}")
+        if settings.start == "set-mode":  # MAVSDK's start_mission(): PX4 Auto (4) / Mission (4)
+            cmd, params = mavlink.MAV_CMD_DO_SET_MODE, (1.0, 4.0, 4.0)
+        else:  # QGroundControl's "Start Mission"
+            cmd, params = mavlink.MAV_CMD_MISSION_START, (0.0, 0.0)
+        result = gcs.command(cmd, params, alive)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise FlightError(f"mission start ({_enum_name('MAV_CMD', cmd)}) refused: "
+                              f"{_enum_name('MAV_RESULT', result)}{gcs.last_text()}")
+        last_seq = m.items[-1].seq
+
+        def finished(msg) -> bool:
+            kind = msg.get_type()
+            if kind == "MISSION_CURRENT":
+                return msg.mission_state == mavlink.MISSION_STATE_COMPLETE
+            return kind == "MISSION_ITEM_REACHED" and msg.seq == last_seq
+
+        end = None
+        while end is None:
+            end = gcs.recv(finished, left(), alive)
+            if end is None:
+                alive()
+        res.facts["end"] = "MISSION_CURRENT COMPLETE" if end.get_type() == "MISSION_CURRENT" else \
+            f"MISSION_ITEM_REACHED {last_seq}"
+    finally:
+        _stop([procs[k] for k in ("plant", "controller") if k in procs])
+        gcs.close()
+    res.facts["items_reached"] = sorted(set(gcs.reached))
+    res.facts["statustext"] = gcs.statustexts
+    for name in ("plant", "controller"):
+        code = procs[name].returncode
+        if code not in (0, -signal.SIGTERM):
+            raise FlightError(f"the {name} process exited with code {code}: {_tail(errs[name])}")
+    _measure(case, settings, run_dir, res)
+
+
+def _measure(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
+    """Tracking numbers from the plant's log (docs/conventions.md, "Tracking error")."""
+    log = run_dir / "plant.npz"
+    if not log.exists():
+        raise FlightError(f"the plant wrote no log ({log})")
+    data = np.load(log)
+    plant = json.loads(str(data["summary"]))
+    stats_file = run_dir / "controller.json"
+    ctrl_stats = json.loads(stats_file.read_text()) if stats_file.exists() else {}
+    ref = case.mission.reference
+    dt = 1.0 / settings.control_rate
+    n = int(round(ref.duration * settings.control_rate))
+    t, xi = np.asarray(data["t"]), np.asarray(data["xi"])
+    k = np.rint(t / dt).astype(int)
+    in_window = (k >= 0) & (k < n)
+    flown = len(set(k[in_window].tolist()))
+    dropped = (n - flown) + int(plant.get("missed") or 0)
+    res.facts.update(steps_expected=n, steps_logged=int(len(t)), plant=plant,
+                     controller=ctrl_stats.get("hil", {}),
+                     controller_errors=int(ctrl_stats.get("controller_errors", 0)))
+    if plant.get("diverged"):
+        raise FlightError(f"the flight diverged: {plant['diverged']}")
+    if flown == 0:
+        raise FlightError("the plant logged no step of the mission")
+    if res.facts["controller_errors"]:
+        raise FlightError(f"the controller reported {res.facts['controller_errors']} errors"
+                          f" ({' | '.join(s for s in res.facts['statustext'] if 'rror' in s)[:200]})")
+    sel = np.flatnonzero(in_window)
+    tk = t[sel]
+    af = load_airframe(settings.airframe)
+    xi_d = np.array([flat_state(ref.sigma(float(tt)), af) for tt in tk])
+    mse = tracking_mse(xi[sel].copy(), xi_d)
+    res.metrics = {f"mse_{s}": mse[s] for s in ("p", "v", "q", "omega")}
+    e_p = np.linalg.norm(xi[sel, 0:3] - xi_d[:, 0:3], axis=1)
+    res.metrics["max_position_error"] = float(np.max(e_p))
+    res.metrics["final_position_error"] = float(e_p[-1])  # at the last step, t = (N - 1) / rate
+    res.metrics["dropped_steps"] = float(dropped)
+    res.status = "passed"
+
+
+def check(res: Result, bounds: Bounds) -> Result:
+    """Compare a flown case with its bounds: any breach (or missing bounds) fails it."""
+    if res.metrics is None:
+        return res
+    entry = bounds.case(res.case.mission.key, res.case.controller)
+    where = f"{bounds.file} [missions.{res.case.mission.key}.{res.case.controller}]"
+    if entry is None:
+        res.status = "failed"
+        res.reason = f"no bounds for {res.case.mission.key} / {res.case.controller} in {bounds.file} " \
+                     "(record them with --update-bounds)"
+        return res
+    for metric in METRICS:
+        if metric in entry and not res.metrics[metric] <= entry[metric]:
+            res.breaches.append(f"{metric} = {res.metrics[metric]:.6g} > bound {entry[metric]:.6g} "
+                                f"{UNITS[metric]} ({where})")
+    if res.breaches:
+        res.status = "failed"
+        res.reason = "; ".join(res.breaches)
+    return res
+
+
+def run(cases: list[Case], settings: Settings, jobs: int = 1,
+        on_result: Callable[[Result], None] | None = None) -> list[Result]:
+    """Fly every case (``jobs`` at a time); results in the order of ``cases``."""
+    lock = threading.Lock()
+
+    def one(case: Case) -> Result:
+        r = fly(case, settings)
+        if on_result is not None:
+            with lock:
+                on_result(r)
+        return r
+
+    if jobs <= 1:
+        return [one(c) for c in cases]
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        return list(pool.map(one, cases))
+
+
+# -- reports ---------------------------------------------------------------------------------------
+def _fmt(v: float | None) -> str:
+    if v is None:
+        return "-"
+    if v == 0:
+        return "0"
+    return f"{v:.3g}" if 1e-3 <= abs(v) < 1e4 else f"{v:.2e}"
+
+
+def table(results: Iterable[Result], bounds: Bounds | None) -> str:
+    """Measured value / bound per metric, one row per case, then the reasons of failures."""
+    short = {"max_position_error": "max_e_p", "final_position_error": "final_e_p", "dropped_steps": "dropped"}
+    head = ["mission", "controller", *(short.get(m, m) for m in METRICS), "wall s", "result"]
+    rows = [head]
+    notes = []
+    for r in results:
+        entry = bounds.case(r.case.mission.key, r.case.controller) if bounds else None
+        cells = [r.case.mission.file.name, r.case.controller]
+        for m in METRICS:
+            if r.metrics is None:
+                cells.append("-")
+                continue
+            cell = _fmt(r.metrics[m])
+            if entry is not None and m in entry:
+                cell += ("!" if not r.metrics[m] <= entry[m] else "") + f"/{_fmt(entry[m])}"
+            cells.append(cell)
+        cells += [f"{r.wall_s:.1f}", r.status.upper() if r.status != "passed" else "ok"]
+        rows.append(cells)
+        if r.reason:
+            notes.append(f"{r.case.name}: {r.reason}")
+    widths = [max(len(row[i]) for row in rows) for i in range(len(head))]
+    out = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows]
+    return "\n".join(out + notes)
+
+
+def write_junit(results: list[Result], file: Path, suite: str = "tailsitter regress") -> None:
+    """JUnit XML: one testcase per (mission, controller); <failure> names the breached bound with the
+    measured value, <error> the reason a case could not be flown."""
+    failures = sum(r.status == "failed" for r in results)
+    errors = sum(r.status == "error" for r in results)
+    root = ET.Element("testsuites", name=suite, tests=str(len(results)), failures=str(failures),
+                      errors=str(errors), time=f"{sum(r.wall_s for r in results):.3f}")
+    ts = ET.SubElement(root, "testsuite", name=suite, tests=str(len(results)), failures=str(failures),
+                       errors=str(errors), skipped="0", time=f"{sum(r.wall_s for r in results):.3f}")
+    for r in results:
+        tc = ET.SubElement(ts, "testcase", classname=f"regress.{r.case.mission.key}",
+                           name=f"{r.case.mission.file.name} {r.case.controller}", time=f"{r.wall_s:.3f}")
+        if r.status == "failed":
+            el = ET.SubElement(tc, "failure", message=r.reason or "",
+                               type="BoundBreached" if r.breaches else "NoBounds")
+            el.text = "\n".join(r.breaches) or (r.reason or "")
+        elif r.status == "error":
+            el = ET.SubElement(tc, "error", message=r.reason or "", type="FlightFailed")
+            el.text = r.reason or ""
+        out = ET.SubElement(tc, "system-out")
+        out.text = json.dumps({"metrics": r.metrics, "log_dir": r.facts.get("log_dir"),
+                               "steps_expected": r.facts.get("steps_expected"),
+                               "items_reached": len(r.facts.get("items_reached", []))})
+    ET.indent(root)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    ET.ElementTree(root).write(file, encoding="utf-8", xml_declaration=True)

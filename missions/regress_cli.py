@@ -1,0 +1,133 @@
+"""``tailsitter regress``: fly missions over MAVLink with each allocated controller, check the
+tracking against stored bounds, print a table, write JUnit XML (missions/regress.py, docs/regress.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from controller.registry import CONTROLLER_NAMES
+from sitl.airframe import load_airframe
+from sitl.cliutil import UsageError, positive, seed_arg
+
+
+def controllers_arg(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in CONTROLLER_NAMES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown controller {', '.join(bad) or repr(text)}; choose from "
+                                         f"{', '.join(CONTROLLER_NAMES)} (comma-separated)")
+    return names
+
+
+def jobs_arg(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"jobs must be a positive integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"jobs must be a positive integer, got {text!r}")
+    return n
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from missions.regress import DEFAULT_BOUNDS, DEFAULT_MARGIN, DEFAULT_TIMEOUT, START_COMMANDS
+
+    r = sub.add_parser("regress", help="scripted mission regressions: fly missions over MAVLink with each "
+                       "allocated controller, check the tracking against stored bounds")
+    r.add_argument("missions", nargs="*", metavar="MISSION",
+                   help=".plan / .waypoints files, or names of shipped missions (default: every "
+                   "missions/files/*.plan)")
+    r.add_argument("--controllers", type=controllers_arg, action="extend", default=None, metavar="A,B",
+                   help="only these controllers (default: those table III allocates to each mission's path)")
+    r.add_argument("--bounds", type=Path, default=DEFAULT_BOUNDS,
+                   help="bounds file (default missions/files/bounds.toml)")
+    r.add_argument("--update-bounds", action="store_true",
+                   help="write bounds = measured x --margin (rounded up) for the cases flown, instead of "
+                   "checking them")
+    r.add_argument("--margin", type=positive("margin"), default=DEFAULT_MARGIN,
+                   help=f"--update-bounds: bound = measured x MARGIN (default {DEFAULT_MARGIN:g})")
+    noise = r.add_mutually_exclusive_group()
+    noise.add_argument("--seed", type=seed_arg, default=0,
+                       help="seed of the eq (28) uncertainties (default 0)")
+    noise.add_argument("--no-noise", action="store_true", help="no initial bias, no input perturbation")
+    r.add_argument("--airframe", default=None, help="airframe TOML of plant and controller (default ux5)")
+    r.add_argument("--rate", type=positive("control rate"), default=250.0,
+                   help="control rate, Hz (default 250)")
+    r.add_argument("--start", choices=START_COMMANDS, default="mission-start",
+                   help="how the mission is started: MAV_CMD_MISSION_START (QGroundControl, default) or "
+                   "DO_SET_MODE to PX4 Auto/Mission (MAVSDK)")
+    r.add_argument("--timeout", type=positive("timeout"), default=DEFAULT_TIMEOUT,
+                   help=f"wall-time limit of one flight, s (default {DEFAULT_TIMEOUT:g})")
+    r.add_argument("--jobs", type=jobs_arg, default=1, help="flights in parallel (default 1)")
+    r.add_argument("--log-dir", type=Path, default=None,
+                   help="folder for each flight's logs (default runs/regress-TIME)")
+    r.add_argument("--junit", type=Path, default=None, metavar="FILE", help="write a JUnit XML report here")
+    r.add_argument("--json", action="store_true", help="print one JSON object per case instead of the table")
+    r.set_defaults(func=cmd_regress)
+
+
+def cmd_regress(args: argparse.Namespace) -> int:
+    from missions import regress as rg
+
+    try:
+        if abs(1e6 / args.rate - round(1e6 / args.rate)) > 1e-6:
+            raise UsageError(f"--rate {args.rate:g}: the control period must be a whole number of µs")
+        af = load_airframe(args.airframe)
+        files = [rg.resolve_mission(m) for m in args.missions] or rg.shipped_missions()
+        missions = [rg.load_mission(f, af) for f in files]
+        bounds = rg.load_bounds(args.bounds, must_exist=not args.update_bounds)
+        cases = rg.plan_cases(missions, args.controllers, bounds)
+    except rg.RegressError as exc:
+        raise UsageError(str(exc)) from None
+    for f in (args.junit,):
+        if f is not None and not f.parent.exists():
+            raise UsageError(f"--junit: folder {f.parent} does not exist")
+    log_dir = args.log_dir or Path("runs") / time.strftime("regress-%Y%m%d-%H%M%S")
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--log-dir {log_dir}: {exc}") from None
+    settings = rg.Settings(airframe=args.airframe, control_rate=args.rate,
+                           seed=None if args.no_noise else args.seed, timeout=args.timeout,
+                           start=args.start, log_dir=log_dir)
+    check_bounds = None if args.update_bounds else bounds
+
+    def report(r: rg.Result) -> None:
+        if check_bounds is not None:
+            rg.check(r, check_bounds)
+        if args.json:
+            print(json.dumps(r.as_dict()), flush=True)
+        else:
+            print(f"  {r.case.name}: {r.status}{'' if r.reason is None else ' - ' + r.reason} "
+                  f"({r.wall_s:.1f} s)", file=sys.stderr, flush=True)
+
+    print(f"tailsitter regress: {len(cases)} flights ({args.jobs} at a time), logs in {log_dir}",
+          file=sys.stderr, flush=True)
+    results = rg.run(cases, settings, args.jobs, on_result=report)
+    code = 0 if all(r.status == "passed" for r in results) else 1
+    if args.update_bounds:
+        flown = [r for r in results if r.metrics is not None]
+        command = "tailsitter " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == [
+            "regress"] else "tailsitter regress --update-bounds"
+        new = rg.update_bounds(bounds, flown, args.margin, settings.as_dict())
+        tmp = Path(tempfile.mkstemp(dir=args.bounds.parent, prefix=".bounds-", suffix=".toml")[1])
+        tmp.write_text(rg.bounds_text(new, command))
+        tmp.replace(args.bounds)
+        print(f"tailsitter regress: wrote bounds of {len(flown)} cases to {args.bounds} "
+              f"(measured x {args.margin:g}, rounded up)", file=sys.stderr)
+        bounds = new
+    if not args.json:
+        print(rg.table(results, bounds))
+    if args.junit is not None:
+        rg.write_junit(results, args.junit)
+    failed = [r for r in results if r.status != "passed"]
+    if failed:
+        print(f"tailsitter regress: {len(failed)} of {len(results)} failed: "
+              + "; ".join(f"{r.case.name}: {r.reason}" for r in failed)[:2000], file=sys.stderr)
+    return code

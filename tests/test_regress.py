@@ -1,0 +1,204 @@
+"""``tailsitter regress``: every shipped mission flown over MAVLink by each controller table III
+allocates to its path (real processes, real UDP, lockstep), checked against missions/files/bounds.toml;
+breached bounds, failures to fly and bad input give non-zero exits and JUnit failures.
+
+The whole matrix (14 flights of 10 s simulated) is one ``tailsitter regress --jobs 2`` run shared by
+the parametrized cases (about 35 s of wall time on 2 cores); meanwhile the same flights are computed
+in-process (``sitl.simulate``) and the numbers compared.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import tomllib
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.registry import ALLOCATION, make_controller
+from mavlink_bridge.testing import tailsitter
+from missions.plan_io import read_mission
+from missions.reference import build_reference
+from missions.regress import DEFAULT_BOUNDS, FILES_DIR, METRICS, bound_from, load_bounds
+from sitl.airframe import load_airframe
+from sitl.simulate import simulate
+
+MATRIX = [(path, ctrl) for path, ctrls in ALLOCATION.items() for ctrl in ctrls]
+RATE = 250.0
+
+
+def _run(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(tailsitter("regress", *argv), capture_output=True, text=True, timeout=timeout)
+
+
+def _cases(stdout: str) -> dict[tuple[str, str], dict]:
+    out = {}
+    for line in stdout.splitlines():
+        d = json.loads(line)
+        out[(d["key"], d["controller"])] = d
+    return out
+
+
+def _in_process(path: str, ctrl: str) -> dict[str, float]:
+    """The same flight in one process (no MAVLink): the mission's reference, seed 0."""
+    af = load_airframe(None)
+    m = read_mission(FILES_DIR / f"{path}.plan")
+    ref = build_reference(m.items, m.home, af)
+    res = simulate(ref, make_controller(ctrl, ref, af, RATE), af, ref.duration, 0, RATE)
+    mse = res.mse()
+    e_p = np.linalg.norm(res.xi[:, :3] - res.xi_d[:, :3], axis=1)
+    return {"steps": res.steps, **{f"mse_{k}": v for k, v in mse.items()},
+            "max_position_error": float(e_p.max()), "final_position_error": float(e_p[-1])}
+
+
+@pytest.fixture(scope="module")
+def matrix(tmp_path_factory):
+    """One regress run over every shipped .plan (default selection), and the in-process numbers."""
+    d = tmp_path_factory.mktemp("regress")
+    junit = d / "junit.xml"
+    proc = subprocess.Popen(tailsitter("regress", "--jobs", "2", "--json", "--junit", str(junit),
+                                       "--log-dir", str(d / "logs")),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        local = {case: _in_process(*case) for case in MATRIX}  # while the flights run
+        out, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return {"code": proc.returncode, "stderr": err, "cases": _cases(out), "junit": junit, "local": local}
+
+
+def test_matrix_is_table_iii_and_passes(matrix):
+    assert matrix["code"] == 0, matrix["stderr"]
+    assert set(matrix["cases"]) == set(MATRIX)  # every shipped mission x every allocated controller
+    suite = ET.parse(matrix["junit"]).getroot().find("testsuite")
+    assert (suite.get("tests"), suite.get("failures"), suite.get("errors")) == (str(len(MATRIX)), "0", "0")
+    names = {tc.get("name") for tc in suite.iter("testcase")}
+    assert names == {f"{p}.plan {c}" for p, c in MATRIX}
+
+
+@pytest.mark.parametrize("path, ctrl", MATRIX)
+def test_mission_flight(matrix, path, ctrl):
+    r = matrix["cases"][(path, ctrl)]
+    assert r["status"] == "passed", r["reason"]
+    f = r["facts"]
+    # the whole 10 s mission, every item reached, the end seen on the wire, no step lost
+    assert f["steps_expected"] == 2500 and f["steps_logged"] >= 2500
+    assert f["items_reached"] == list(range(21))
+    assert f["end"] in ("MISSION_CURRENT COMPLETE", "MISSION_ITEM_REACHED 20")
+    assert r["metrics"]["dropped_steps"] == 0 and f["plant"]["missed"] == 0 and f["controller_errors"] == 0
+    # within the checked-in bounds
+    bound = tomllib.loads(DEFAULT_BOUNDS.read_text())["missions"][path][ctrl]
+    for m in METRICS:
+        assert r["metrics"][m] <= bound[m], m
+    # the MAVLink lockstep flight is the in-process flight up to the wire's quantisation
+    local = matrix["local"][(path, ctrl)]
+    assert local["steps"] == 2500
+    for m in ("mse_p", "mse_v", "mse_q", "mse_omega", "max_position_error"):
+        assert r["metrics"][m] == pytest.approx(local[m], rel=1e-3), m
+    assert r["metrics"]["final_position_error"] == pytest.approx(local["final_position_error"], rel=0.1, abs=2e-3)
+    # the eq-28 initial bias of seed 0 is there (10 m position std): MSE_p is tens of m^2
+    assert 20 < r["metrics"]["mse_p"] < 100 and r["metrics"]["final_position_error"] < 0.5
+
+
+def test_checked_in_bounds_cover_table_iii():
+    b = load_bounds(DEFAULT_BOUNDS)
+    assert b.settings["seed"] == 0 and b.settings["noise"] is True and b.settings["margin"] == 3.0
+    for path, ctrls in ALLOCATION.items():
+        entry = b.missions[path]
+        assert entry["path"] == path
+        assert set(entry) - {"path"} == set(ctrls)
+        for c in ctrls:
+            for m in METRICS:  # derived as documented: measured x 3, rounded up to 2 digits
+                assert entry[c][m] == bound_from(entry[c]["measured"][m], 3.0)
+
+
+def test_bound_rounding():
+    assert bound_from(44.2742, 3.0) == 140.0
+    assert bound_from(0.0441902, 3.0) == 0.14
+    assert bound_from(0.04, 3.0) == 0.12
+    assert bound_from(0.00334, 3.0) == 0.011
+    assert bound_from(0.0, 3.0) == 0.0
+    for x in (1e-7, 0.123456, 3.3333, 99.99, 12345.6):
+        assert x * 3 <= bound_from(x, 3.0) <= x * 3 * 1.1
+
+
+def test_update_then_breach(tmp_path):
+    """--update-bounds records measured x margin; an impossibly tight bound is a JUnit failure, exit 1."""
+    bounds = tmp_path / "bounds.toml"
+    r = _run("landing", "--controllers", "csfl", "--update-bounds", "--bounds", str(bounds), "--json",
+             "--log-dir", str(tmp_path / "a"))
+    assert r.returncode == 0, r.stderr
+    measured = _cases(r.stdout)[("landing", "csfl")]["metrics"]
+    written = tomllib.loads(bounds.read_text())["missions"]["landing"]["csfl"]
+    assert written["mse_p"] == bound_from(measured["mse_p"], 3.0) >= 3 * measured["mse_p"]
+    assert written["measured"]["mse_p"] == pytest.approx(measured["mse_p"], rel=1e-5)
+
+    text = bounds.read_text().replace(f"mse_q = {written['mse_q']!r}", "mse_q = 1e-09", 1)
+    assert "mse_q = 1e-09" in text
+    bounds.write_text(text)
+    junit = tmp_path / "junit.xml"
+    r = _run("landing", "--controllers", "csfl", "--bounds", str(bounds), "--junit", str(junit),
+             "--log-dir", str(tmp_path / "b"))
+    assert r.returncode == 1
+    assert "mse_q" in r.stderr and "> bound 1e-09" in r.stderr
+    assert "FAILED" in r.stdout  # the table
+    tc = ET.parse(junit).getroot().find("testsuite/testcase")
+    fail = tc.find("failure")
+    assert fail is not None and fail.get("type") == "BoundBreached"
+    msg = fail.get("message")
+    assert msg.startswith("mse_q = ") and "> bound 1e-09 rad^2" in msg and "[missions.landing.csfl]" in msg
+    assert float(msg.split()[2]) == pytest.approx(measured["mse_q"], rel=1e-5)  # the same flight again
+
+
+def test_failure_to_fly_is_a_junit_error(tmp_path):
+    junit = tmp_path / "junit.xml"
+    r = _run("take-off", "--controllers", "csfl", "--timeout", "0.5", "--junit", str(junit),
+             "--log-dir", str(tmp_path))
+    assert r.returncode == 1
+    assert "wall-time timeout" in r.stderr
+    err = ET.parse(junit).getroot().find("testsuite/testcase/error")
+    assert err is not None and "0.5 s wall-time timeout" in err.get("message")
+
+
+def test_missing_bounds_fail(tmp_path):
+    bounds = tmp_path / "bounds.toml"
+    bounds.write_text('[missions.landing]\npath = "landing"\n')
+    r = _run("landing", "--controllers", "csfl", "--bounds", str(bounds), "--log-dir", str(tmp_path))
+    assert r.returncode == 1 and "no bounds for landing / csfl" in r.stderr
+
+
+def _bad_plan(tmp_path: Path) -> Path:
+    plan = json.loads((FILES_DIR / "landing.plan").read_text())
+    plan["mission"]["items"][3]["command"] = 22  # MAV_CMD_NAV_TAKEOFF: not flyable
+    p = tmp_path / "landing.plan"
+    p.write_text(json.dumps(plan))
+    return p
+
+
+@pytest.mark.parametrize("make, argv, message", [
+    (lambda d: d / "nope.plan", (), "no such mission file"),
+    (lambda d: (d / "x.plan").write_text("{not json") and d / "x.plan", (), "x.plan"),
+    (lambda d: (d / "x.waypoints").write_text("QGC WPL 110\n0\t1\t0\t16\n") and d / "x.waypoints", (),
+     "line 2"),
+    (_bad_plan, (), "MAV_CMD_NAV_TAKEOFF"),
+    (lambda d: FILES_DIR / "landing.plan", ("--controllers", "psi-dfl-rim"), "no (mission, controller) pair"),
+    (lambda d: FILES_DIR / "landing.plan", ("--controllers", "pid"), "unknown controller pid"),
+    (lambda d: FILES_DIR / "landing.plan", ("--bounds", "/nonexistent/b.toml"), "no such file"),
+])
+def test_bad_input_is_one_line_exit_2(tmp_path, make, argv, message):
+    r = _run(str(make(tmp_path)), *argv, "--log-dir", str(tmp_path / "logs"), timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith("tailsitter: error: ") and r.stderr.count("\n") == 1, r.stderr
+    assert message in r.stderr
+
+
+def test_unknown_path_needs_controllers(tmp_path):
+    m = tmp_path / "my-survey.plan"
+    m.write_text((FILES_DIR / "take-off.plan").read_text())
+    r = _run(str(m), "--log-dir", str(tmp_path / "logs"), timeout=60)
+    assert r.returncode == 2 and "cannot tell which paper path" in r.stderr

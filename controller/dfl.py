@@ -42,6 +42,8 @@ from sitl.airframe import Airframe
 from sitl.dynamics import euler_accels, euler_rates, xi_dot
 
 NIM_XTOL = 1e-12  # relative step tolerance of scipy's hybrd on the 4 unknowns
+RIM_LOST = 1e3  # |k''| beyond which the RIM has lost the inverse (it is O(1e-4) in tracking)
+RIM_DAMPING = 0.1  # units of d k''/d lambda; see _advance_lambda
 RIM_ALPHA = 100.0  # 1/s, convergence rate of k'' (eq 20): time constant 10 ms = 2.5 control periods
 
 # Indices into w = (vx, vy, vz, psi, phi, theta, dpsi, dphi, dtheta, ax, ay, az, jx, jy, jz),
@@ -141,6 +143,7 @@ class DFL:
         self.gains = gains or DFLGains.paper(control_rate)
         self._K = np.vstack([self.gains.xy, self.gains.xy, self.gains.z])  # (3, 4)
         self._phys = (airframe.m, airframe.g, airframe.kL)
+        self._u_min, self._u_max = np.array(airframe.input_min), np.array(airframe.input_max)
         # Controller states: gamma (and lambda for RIM) start on the reference at t = 0.
         s0 = reference.sigma(0.0)
         jet0 = np.concatenate([s0.p[2], s0.p[3]])  # (p'', p''') at t = 0, w[9:15]
@@ -233,8 +236,18 @@ class DFL:
         # then the total d/dt of k'' with lambda held: d_xi k'' xi' + d_gamma k'' gamma'.
         dzeta = -(Fa_inv @ (J[inv.ix_expl_rest] @ wrest))
         k2_dot = J[inv.ix_k_rest] @ wrest + J[inv.ix_k_expl] @ dzeta
+        if not np.all(np.abs(k2) < RIM_LOST):
+            raise SingularFlatMapError(
+                f"{self.name}: the real-time inverse lost track (|k''| = {np.abs(k2).max():.3g}, "
+                f"lambda = {self.lam}): the state left the region where the inverse converges"
+            )
         step = self.newton_factor * k2 + self.dt * k2_dot
-        self.lam = self.lam - small_inverse(dk_dlam, f"{self.name}: d k''/d lambda") @ step
+        # Damped (Levenberg-Marquardt) inverse of d k''/d lambda: the plain Newton step of eq (21)
+        # where it is well conditioned, bounded where d k''/d lambda passes through zero (off the
+        # nominal path the Psi-inverse has singular points besides those of section III-F).
+        M = dk_dlam
+        reg = M.T @ M + (RIM_DAMPING**2) * np.eye(M.shape[0])
+        self.lam = self.lam - small_inverse(reg, f"{self.name}: d k''/d lambda") @ (M.T @ step)
         self.internals = {
             **{f"lambda{i}": float(v) for i, v in enumerate(self.lam)},
             **{f"k2_{i}": float(v) for i, v in enumerate(k2)},
@@ -256,6 +269,10 @@ class DFL:
         nu_psi = ref.psi[2] - self.gains.psi[0] * dpsi_err - self.gains.psi[1] * (w[6] - ref.psi[1])
         p = np.vstack([chi, nu[None, :]])
         u = flat_input(FlatOutput(p, np.array([xi[3], w[6], nu_psi])), self.af)
+        if not np.all(np.isfinite(u)):
+            raise SingularFlatMapError(f"{self.name}: the flat input is not finite at t = {t:.3f} s")
+        # The actuators saturate: command (and, for RIM, predict with) what can be applied.
+        u = np.minimum(np.maximum(u, self._u_min), self._u_max)
         if self.method == "rim":
             self._advance_lambda(xi, u, w, nu, k2, dk_dlam, J, Fa_inv)
         self.gamma = self.inv.advance_gamma(self.gamma, nu, self.dt)

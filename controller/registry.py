@@ -99,3 +99,19 @@ def build_law(name: str, reference: Reference, airframe: Airframe, control_rate:
     gains = DFLGains.paper(control_rate, q_xy=p["q_xy"], q_z=p["q_z"], r=p["r"], t_psi=p["t_psi"])
     return DFL(reference, airframe, control_rate, inverse, method,
                alpha=p.get("alpha", 100.0), gains=gains)
+
+
+def controller_gains(name: str, control_rate: float,
+                     params: Mapping[str, float] | None = None) -> dict[str, object]:
+    """The tunables of ``name`` and the loop gains they give at ``control_rate`` (for records)."""
+    p = _resolve(name, params)
+    out: dict[str, object] = {"params": p}
+    if name == "csfl":
+        out["K_p"] = [1.0 / p["t_p"] ** 2, 2.0 / p["t_p"]]
+        out["K_q"] = [1.0 / p["t_q"] ** 2, 2.0 / p["t_q"]]
+    elif name != "open-loop":
+        from controller.gains import DFLGains
+
+        g = DFLGains.paper(control_rate, q_xy=p["q_xy"], q_z=p["q_z"], r=p["r"], t_psi=p["t_psi"])
+        out["K"] = g.as_dict()
+    return out

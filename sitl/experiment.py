@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.base import Controller
-from controller.registry import ALLOCATION, CLOSED_LOOP, make_controller
+from controller.registry import ALLOCATION, CLOSED_LOOP, controller_gains, make_controller
 from missions.paths import PATH_NAMES, get_path
 from sitl.airframe import Airframe
 from sitl.dynamics import NonFiniteError
@@ -607,6 +607,8 @@ def run_campaign(
         "flights": len(specs),
         "flight_wall_s": fly_s,
         "wall_s": wall,
+        "gains": {c: controller_gains(c, campaign.control_rate)
+                  for c in sorted({c for _, c in campaign.pairs})},
         "summary": rows,
         "figures": [f.name for f in figs],
     }

@@ -86,6 +86,11 @@ def test_tiny_campaign_files_physics_and_rerun(tmp_path: Path, capsys: pytest.Ca
         assert w > 300 and h > 200
     nums = run_numbers(out)
     assert sorted(nums) == [(p, "csfl", i) for p in ("ascending-turn", "take-off") for i in (0, 1)]
+    # The gains flown are recorded with the results: T_p = 1 s, T_q = 0.1 s -> K = (1/T^2, 2/T).
+    gains = json.loads((out / "campaign.json").read_text())["gains"]["csfl"]
+    assert gains["params"] == {"t_p": 1.0, "t_q": 0.1}
+    np.testing.assert_allclose(gains["K_p"], [1.0, 2.0])
+    np.testing.assert_allclose(gains["K_q"], [100.0, 20.0])
 
     # Each run's numbers are those of a direct simulate() with its seed (the bias is real and is
     # being removed: the linear loop with T_p = 1 s leaves (1 + 2) e^-2 = 41 % after 2 s; with

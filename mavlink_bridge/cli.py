@@ -18,9 +18,10 @@ import numpy as np
 from controller.base import Reference
 from controller.registry import CONTROLLER_NAMES, allocation_error
 from mavlink_bridge.link import LinkError, parse_url
-from mavlink_bridge.missionfile import path_items, read_wpl, write_plan, write_wpl
+from mavlink_bridge.missionfile import path_items, read_mission_file
 from missions.items import MissionError
 from missions.paths import DEFAULT_PATH, PATH_NAMES, get_path
+from missions.plan_io import Mission, MissionFileError, write_plan, write_waypoints
 from sitl.airframe import Airframe, load_airframe
 from sitl.cliutil import UsageError, positive, seed_arg
 from sitl.geodesy import Home
@@ -60,11 +61,13 @@ def _common(p: argparse.ArgumentParser, reference: bool = True) -> None:
         ref.add_argument("--path", default=None, choices=PATH_NAMES, metavar="NAME",
                          help=f"fly this analytic path: {', '.join(PATH_NAMES)} (default {DEFAULT_PATH})")
         ref.add_argument("--mission", type=Path, default=None, metavar="FILE",
-                         help="fly this mission (QGC WPL 110 file; row i is item seq i)")
+                         help="fly this mission: a QGroundControl .plan or a QGC WPL 110 .waypoints "
+                         "file (row 0 = home); its home is used unless --home is given")
     p.add_argument("--airframe", default=None, help="airframe TOML (default ux5)")
     p.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
                    help=f"control rate in Hz (default {DEFAULT_CONTROL_RATE:g})")
-    p.add_argument("--home", type=home_arg, default=Home(), help="home LAT,LON,ALT (default PX4's Zurich)")
+    p.add_argument("--home", type=home_arg, default=None,
+                   help="home LAT,LON,ALT (default: the mission file's, else PX4's Zurich)")
 
 
 def _noise(p: argparse.ArgumentParser) -> None:
@@ -105,6 +108,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--mission-timeout", type=positive("mission timeout"), default=1.5,
                    help="mission upload: re-request an item after this many s (default 1.5)")
     c.add_argument("--stats", type=Path, default=None, help="write the link statistics (JSON) here at exit")
+    c.add_argument("--log", type=Path, default=None, metavar="FILE.mcap",
+                   help="MCAP flight log (docs/logs.md): state, reference, input, error, internals, events")
+    c.add_argument("--tlog", type=Path, default=None, metavar="FILE.tlog",
+                   help="MAVLink telemetry log of the ground-station link (pymavlink/MAVProxy .tlog)")
     c.set_defaults(func=cmd_controller)
 
     la = sub.add_parser("launch", help="start plant and controller, fly a mission, stop both, summarise")
@@ -122,6 +129,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     la.add_argument("--api-url", type=url_arg, default=DEFAULT_API)
     la.add_argument("--waypoints", type=int, default=5, help="waypoints of the default mission (default 5)")
     la.add_argument("--log-dir", type=Path, default=None, help="folder for logs (default runs/launch-TIME)")
+    la.add_argument("--log", type=Path, default=None, metavar="FILE.mcap",
+                    help="the flight's MCAP log (default LOG_DIR/flight.mcap); the ground-station link's "
+                    "telemetry log goes beside it as FILE.tlog")
     la.add_argument("--timeout", type=positive("timeout"), default=None,
                     help="scripted flight: give up after this many s of wall time")
     la.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -129,12 +139,25 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # -- sitl --------------------------------------------------------------------------------------------
-def _reference(args: argparse.Namespace, airframe):
-    if getattr(args, "mission", None) is not None:
+def _mission(args: argparse.Namespace) -> Mission | None:
+    """The --mission file read (missions.plan_io), with --home (if given) as its home."""
+    if getattr(args, "mission", None) is None:
+        return None
+    try:
+        m = read_mission_file(args.mission, args.home)
+    except MissionFileError as exc:
+        raise UsageError(f"--mission: {exc}") from None
+    if args.home is not None:
+        m.home = args.home
+    return m
+
+
+def _reference(args: argparse.Namespace, airframe, mission: Mission | None):
+    if mission is not None:
         from missions.reference import build_reference
 
         try:
-            return build_reference(read_wpl(args.mission), args.home, airframe)
+            return build_reference(mission.items, mission.home, airframe)
         except MissionError as exc:
             raise UsageError(f"--mission {args.mission}: {exc}") from None
     return get_path(args.path or DEFAULT_PATH)
@@ -146,10 +169,12 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     af = load_airframe(args.airframe)
     seed = None if args.no_noise else args.seed
     _check_rate(args.rate)
-    ref = _reference(args, af)
+    mission = _mission(args)
+    ref = _reference(args, af, mission)
+    home = mission.home if mission is not None else (args.home or Home())
     try:
         proc = PlantProcess(af, launch_state_for(ref, af, seed), args.url, args.rate, args.physics_rate, seed,
-                            args.home, args.realtime, args.resend_timeout, args.steps)
+                            home, args.realtime, args.resend_timeout, args.steps)
     except (ValueError, LinkError) as exc:
         raise UsageError(str(exc)) from None
     return run_plant(proc, args.log, args.json)
@@ -166,10 +191,13 @@ def cmd_controller(args: argparse.Namespace) -> int:
 
     cfg = AutopilotConfig(
         airframe=load_airframe(args.airframe), controller=args.controller, path=args.path,
-        control_rate=args.rate, home=args.home, hil_url=args.hil_url,
+        control_rate=args.rate, home=args.home or Home(), hil_url=args.hil_url,
         gcs_urls=(args.gcs_url, args.api_url), realtime=args.realtime, duration=args.duration,
-        mission_timeout=args.mission_timeout,
+        mission_timeout=args.mission_timeout, log=args.log, tlog=args.tlog,
     )
+    for opt, path in (("--log", args.log), ("--tlog", args.tlog)):
+        if path is not None and not path.parent.is_dir():
+            raise UsageError(f"{opt} {path}: folder {path.parent} does not exist")
     _check_rate(args.rate)
     try:
         ap = Autopilot(cfg)
@@ -252,7 +280,7 @@ def _print_summary(s: dict) -> None:
           f"duplicate answers {pl['duplicates']}, "
           f"duplicate states re-answered {c.get('duplicates', 0)}, stale states {c.get('stale', 0)}, "
           f"malformed {pl['bad_packets']}")
-    print(f"log: {s['log']}")
+    print(f"log: {s['log']} (MCAP), {s.get('tlog')} (tlog), plant {s.get('plant_log')}")
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
@@ -267,25 +295,31 @@ def cmd_launch(args: argparse.Namespace) -> int:
         why = allocation_error(args.controller, args.path or DEFAULT_PATH)
         if why is not None:
             raise UsageError(why.split(";")[0])
-    ref = _reference(args, af)
+    mission = _mission(args)
+    home = mission.home if mission is not None else (args.home or Home())
+    ref = _reference(args, af, mission)
     duration = args.duration or float(getattr(ref, "duration", 10.0))
     realtime = args.realtime if args.realtime is not None else (1.0 if args.interactive else None)
     log_dir = args.log_dir or Path("runs") / time.strftime("launch-%Y%m%d-%H%M%S")
     log_dir.mkdir(parents=True, exist_ok=True)
-    if args.mission is not None:
-        mission_file, items = args.mission, read_wpl(args.mission)
+    if mission is not None:
+        mission_file, items = args.mission, mission.items
     else:
-        items = path_items(ref, args.home, args.waypoints, duration)
+        items = path_items(ref, home, args.waypoints, duration)
         mission_file = log_dir / "mission.waypoints"
-        write_wpl(mission_file, items)
-        write_plan(log_dir / "mission.plan", items, args.home)
-    common = ["--rate", repr(args.rate), "--home", f"{args.home.lat},{args.home.lon},{args.home.alt}"]
+        write_waypoints(mission_file, Mission(home, items))
+        write_plan(log_dir / "mission.plan", Mission(home, items))
+    flight_log = args.log or log_dir / "flight.mcap"
+    if not flight_log.parent.is_dir():
+        raise UsageError(f"--log {flight_log}: folder {flight_log.parent} does not exist")
+    tlog = flight_log.with_suffix(".tlog")
+    common = ["--rate", repr(args.rate), "--home", f"{home.lat!r},{home.lon!r},{home.alt!r}"]
     if args.airframe:
         common += ["--airframe", str(args.airframe)]
     hil = f"127.0.0.1:{args.hil_port}"
     ctrl_argv = ["controller", *common, "--controller", args.controller, "--hil-url", f"udpin:{hil}",
                  "--gcs-url", args.gcs_url, "--api-url", args.api_url,
-                 "--stats", str(log_dir / "controller.json")]
+                 "--stats", str(log_dir / "controller.json"), "--log", str(flight_log), "--tlog", str(tlog)]
     if args.mission is None:
         ctrl_argv += ["--path", args.path or DEFAULT_PATH]
     if args.duration:
@@ -379,6 +413,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
         ctrl_stats = json.loads((log_dir / "controller.json").read_text())
     flown = None if args.interactive and interrupted else duration
     summary = summarize(log, ref, af, args.rate, flown, ctrl_stats)
+    summary.update(log=str(flight_log) if flight_log.exists() else None, plant_log=str(log),
+                   tlog=str(tlog) if tlog.exists() else None)
     summary.update(status=status, interrupted=interrupted,
                    path=None if args.mission else (args.path or DEFAULT_PATH),
                    mission=str(mission_file), controller_name=args.controller, seed=seed,

@@ -1,8 +1,9 @@
 """The command microservice: COMMAND_LONG and COMMAND_INT, each answered by one COMMAND_ACK.
 
 Supported: arm/disarm (400), set mode (176, PX4 and ArduPlane numbering), mission start (300),
-set current mission item (224), request message (512), set message interval (511), get home
-position (410), request autopilot capabilities (520). Anything else: MAV_RESULT_UNSUPPORTED.
+pause/continue (193), takeoff (22: the launcher releases the vehicle into a loiter), set current
+mission item (224), request message (512), set message interval (511), get home position (410),
+request autopilot capabilities (520). Anything else: MAV_RESULT_UNSUPPORTED.
 """
 
 from __future__ import annotations
@@ -46,6 +47,8 @@ class CommandService:
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self.arm_disarm,
             mavlink.MAV_CMD_DO_SET_MODE: self.set_mode,
             mavlink.MAV_CMD_MISSION_START: self.mission_start,
+            mavlink.MAV_CMD_DO_PAUSE_CONTINUE: self.pause_continue,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self.takeoff,
             mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: self.set_current,
             mavlink.MAV_CMD_REQUEST_MESSAGE: self.request_message,
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self.set_message_interval,
@@ -89,6 +92,21 @@ class CommandService:
 
     def mission_start(self, link: Link, p: list, now: float) -> int:
         return ACCEPTED if self.ap.set_mode(MODE_MISSION) else DENIED
+
+    def pause_continue(self, link: Link, p: list, now: float) -> int:
+        """param1 0: pause (a loiter, mode Hold); 1: continue the mission (mode Mission)."""
+        if p[0] not in (0.0, 1.0):
+            self.ap.statustext(mavlink.MAV_SEVERITY_WARNING, f"Pause/continue: param1 {p[0]:g} is not 0 or 1")
+            return DENIED
+        return ACCEPTED if self.ap.set_mode(MODE_MISSION if p[0] == 1.0 else MODE_HOLD) else DENIED
+
+    def takeoff(self, link: Link, p: list, now: float) -> int:
+        reason = self.ap.takeoff(now)
+        if reason is not None:
+            self.ap.statustext(mavlink.MAV_SEVERITY_ERROR, f"Takeoff denied: {reason}")
+            return DENIED
+        self.ap.statustext(mavlink.MAV_SEVERITY_INFO, "Takeoff: released into a loiter")
+        return ACCEPTED
 
     def set_current(self, link: Link, p: list, now: float) -> int:
         return ACCEPTED if self.ap.mission.set_current(int(p[0])) else DENIED

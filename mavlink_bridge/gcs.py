@@ -33,6 +33,8 @@ class GroundStation:
         self.mav = self.conn.mav
         self.ts, self.tc = target_system, target_component
         self.statustexts: list[str] = []
+        self.reached: list[int] = []  # every MISSION_ITEM_REACHED seq, in order
+        self.progress: list[tuple[int, int, int]] = []  # every MISSION_CURRENT (seq, total, state)
         self.last: dict[str, object] = {}
         self._next_hb = 0.0
 
@@ -64,6 +66,10 @@ class GroundStation:
             self.last[kind] = m
             if kind == "STATUSTEXT":
                 self.statustexts.append(m.text)
+            elif kind == "MISSION_ITEM_REACHED":
+                self.reached.append(m.seq)
+            elif kind == "MISSION_CURRENT":
+                self.progress.append((m.seq, m.total, m.mission_state))
             if (types is None or kind in types) and (cond is None or cond(m)):
                 return m
 

@@ -8,7 +8,10 @@ count of malformed packets (ignored). ``udpin`` listens and answers whoever last
 from __future__ import annotations
 
 import socket
+import struct
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -68,6 +71,16 @@ class Link:
         self.bad_packets = 0
         self.received = 0
         self.sent = 0
+        self.tlog = None
+
+    def open_tlog(self, path: Path) -> None:
+        """Record every message sent or received here as a MAVLink telemetry log (``.tlog``): each
+        frame prefixed by the 8-byte big-endian wall-clock time in µs (as MAVProxy writes them)."""
+        self.tlog = open(path, "wb", buffering=0)  # noqa: SIM115 - closed in close()
+
+    def _record(self, frame: bytes) -> None:
+        if self.tlog is not None:
+            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(frame))
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -100,6 +113,8 @@ class Link:
                 else:
                     self.received += 1
                     out.append(m)
+                    if self.tlog is not None:
+                        self._record(m.get_msgbuf())
 
     def send(self, msg: mavlink.MAVLink_message) -> bytes | None:
         """Pack and send ``msg``; returns the bytes sent (None when there is no peer yet)."""
@@ -115,8 +130,13 @@ class Link:
         try:
             self.sock.sendto(buf, self.peer)
             self.sent += 1
+            if self.tlog is not None:
+                self._record(buf)
         except OSError:  # no listener yet (ICMP unreachable) or a full buffer: UDP is lossy
             pass
 
     def close(self) -> None:
         self.sock.close()
+        if self.tlog is not None:
+            self.tlog.close()
+            self.tlog = None

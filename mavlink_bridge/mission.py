@@ -9,12 +9,17 @@
 * MISSION_CLEAR_ALL, MISSION_SET_CURRENT (and MAV_CMD_DO_SET_MISSION_CURRENT).
 * Fence and rally (any mission_type but 0, or 255 for clear): MAV_MISSION_UNSUPPORTED.
 
-Sequence numbers follow PX4 (and MAVSDK): item 0 is the first waypoint, home is not an item.
+Sequence numbers follow PX4 (and MAVSDK): item 0 is the first waypoint, home is not an item
+(except an item 0 that is the home position itself, as MAVProxy's ``wp load`` sends it: it is
+kept, and not flown; ``Autopilot.home_item``). A mission uploaded in flight replaces the one
+being flown at once (``Autopilot.check_mission`` builds it from the current reference state, and
+a mission that cannot be flown from there is rejected, the old one kept).
 """
 
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -43,7 +48,7 @@ SUPPORTED_COMMANDS = NAV_COMMANDS + (MAV_CMD_DO_CHANGE_SPEED,)
 
 def _error_code(exc: MissionError) -> int:
     text = exc.message.lower()
-    if "frame" in text:
+    if re.search(r"(?<!air)frame\b", text):  # not "the airframe's limits" of a feasibility error
         return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
     if "not supported" in text or "unsupported" in text or "command" in text:
         return mavlink.MAV_MISSION_UNSUPPORTED
@@ -238,8 +243,13 @@ class MissionService:
                 self._request(up)
 
     def set_current(self, seq: int) -> bool:
+        """Make ``seq`` the current item; in flight in Mission mode the vehicle flies to it now."""
         if not 0 <= seq < len(self.items):
             return False
+        before = self.current
         self.current = seq
+        if not self.ap.current_changed(seq):
+            self.current = before
+            return False
         self.ap.send_mission_current()
         return True

@@ -1,21 +1,23 @@
-"""Mission files (QGC WPL 110 text, as MAVProxy's ``wp load`` reads) and the default mission.
+"""Mission files for ``tailsitter sitl`` / ``launch --mission``, and the default mission of ``launch``.
 
-Row ``i`` of the file is mission item ``seq = i`` (PX4/MAVSDK numbering: item 0 is the first
-waypoint, not home). The default mission of ``tailsitter launch`` samples an analytic path.
+Files are read with ``missions.plan_io`` (QGroundControl ``.plan``, or ``QGC WPL 110`` whose row 0
+is the home position: the ArduPilot convention, docs/missions.md). One compatibility reading is
+kept: a ``QGC WPL 110`` file whose row 0 is *not* in frame GLOBAL (0) cannot be a home row, so it
+is read the way earlier versions of ``tailsitter sitl`` read every file, row ``i`` = item ``seq
+i`` with no home row (``missions/regress.py`` writes such files for the plant); a note says so on
+stderr. The default mission of ``tailsitter launch`` samples an analytic path.
 """
 
 from __future__ import annotations
 
-import json
-import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from missions.items import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MissionError, MissionItem
+from missions.plan_io import WPL_HEADER, Mission, MissionFileError, read_mission
 from sitl.geodesy import Home, ned_to_geodetic
-
-HEADER = "QGC WPL 110"
 
 
 def path_items(path: object, home: Home, n: int = 5, duration: float | None = None) -> list[MissionItem]:
@@ -31,56 +33,53 @@ def path_items(path: object, home: Home, n: int = 5, duration: float | None = No
     return items
 
 
-def write_wpl(path: Path, items: list[MissionItem]) -> None:
-    lines = [HEADER]
-    for it in items:
-        lines.append("\t".join(str(v) for v in (
-            it.seq, it.current, it.frame, it.command, repr(it.param1), repr(it.param2), repr(it.param3),
-            repr(it.param4), f"{it.x * 1e-7:.7f}", f"{it.y * 1e-7:.7f}", repr(it.z), it.autocontinue)))
-    path.write_text("\n".join(lines) + "\n")
+def _first_row_frame(text: str) -> int | None:
+    lines = [ln.strip() for ln in text.splitlines()]
+    if not lines or lines[0] != WPL_HEADER:
+        return None
+    for ln in lines[1:]:
+        if ln and not ln.startswith("#"):
+            f = ln.split()
+            try:
+                return int(f[2]) if len(f) == 12 else None
+            except ValueError:
+                return None
+    return None
 
 
-def read_wpl(path: Path) -> list[MissionItem]:
-    """Items of a QGC WPL 110 file; ``MissionError`` naming the line for a bad one."""
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise MissionError(None, f"cannot read {path}: {exc}") from None
-    lines = [ln for ln in text.splitlines() if ln.strip()]
-    if not lines or not lines[0].startswith("QGC WPL"):
-        raise MissionError(None, f"{path}: not a QGC WPL file (first line must be '{HEADER}')")
+def _read_legacy_wpl(p: Path, home: Home) -> Mission:
+    """Row ``i`` = item ``seq i`` (no home row); pymavlink's ``mavwp`` parses the rows."""
+    from pymavlink import mavwp
+
+    loader = mavwp.MAVWPLoader()
+    loader.load(str(p))
     items = []
-    for lineno, ln in enumerate(lines[1:], start=2):
-        f = ln.split()
-        if len(f) != 12:
-            raise MissionError(None, f"{path}:{lineno}: expected 12 fields, got {len(f)}")
+    for i in range(loader.count()):
+        w = loader.wp(i)
         try:
-            items.append(MissionItem(
-                seq=int(f[0]), current=int(f[1]), frame=int(f[2]), command=int(f[3]),
-                param1=float(f[4]), param2=float(f[5]), param3=float(f[6]), param4=float(f[7]),
-                x=round(float(f[8]) * 1e7), y=round(float(f[9]) * 1e7), z=float(f[10]),
-                autocontinue=int(f[11])))
-        except ValueError as exc:
-            raise MissionError(None, f"{path}:{lineno}: {exc}") from None
-    return items
+            items.append(MissionItem(seq=i, frame=w.frame, command=w.command, autocontinue=w.autocontinue,
+                                     param1=w.param1, param2=w.param2, param3=w.param3, param4=w.param4,
+                                     x=round(w.x * 1e7), y=round(w.y * 1e7), z=w.z))
+        except MissionError as exc:
+            raise MissionFileError(f"{p}: row {i}: {exc.message}") from None
+    return Mission(home, items)
 
 
-def write_plan(path: Path, items: list[MissionItem], home: Home, cruise_speed: float = 16.0) -> None:
-    """The mission as a QGroundControl ``.plan`` (File -> Open in QGC's Plan view, then Upload)."""
-    def num(v: float) -> float | None:
-        return None if math.isnan(v) else v
+def read_mission_file(path: Path, home: Home | None = None) -> Mission:
+    """The mission of a ``.plan`` / ``.waypoints`` file; ``MissionFileError`` naming the line."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise MissionFileError(f"{p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MissionFileError(f"{p}: cannot be read: {exc}") from None
+    frame = _first_row_frame(text)
+    if frame is not None and frame not in (0, 5):
+        from missions.plan_io import _check_wpl_lines
 
-    plan = {
-        "fileType": "Plan", "version": 1, "groundStation": "QGroundControl",
-        "mission": {
-            "version": 2, "firmwareType": 0, "vehicleType": 19, "cruiseSpeed": cruise_speed,
-            "hoverSpeed": 5, "plannedHomePosition": [home.lat, home.lon, home.alt],
-            "items": [{"type": "SimpleItem", "command": it.command, "frame": it.frame,
-                       "params": [num(it.param1), num(it.param2), num(it.param3), num(it.param4),
-                                  it.x * 1e-7, it.y * 1e-7, it.z],
-                       "autoContinue": bool(it.autocontinue), "doJumpId": it.seq + 1} for it in items],
-        },
-        "geoFence": {"version": 2, "circles": [], "polygons": []},
-        "rallyPoints": {"version": 2, "points": []},
-    }
-    path.write_text(json.dumps(plan, indent=2) + "\n")
+        _check_wpl_lines(p, text)
+        print(f"tailsitter: {p}: row 0 is not a home position (frame {frame}, not GLOBAL 0): read as "
+              "item 0 (no home row)", file=sys.stderr)
+        return _read_legacy_wpl(p, home or Home())
+    return read_mission(p)

@@ -72,11 +72,11 @@ def shipped_missions(suffix: str = ".plan") -> list[Path]:
 
 
 def resolve_mission(arg: str | Path) -> Path:
-    """A mission file argument: a path, or the name of a shipped mission (``landing``)."""
+    """A mission file argument: a path, or a shipped mission by name (``landing``, ``landing.waypoints``)."""
     p = Path(arg)
-    if p.exists() or p.suffix:
+    if p.exists() or p.parent != Path("."):
         return p
-    shipped = FILES_DIR / f"{p.name}.plan"
+    shipped = FILES_DIR / (p.name if p.suffix in (".plan", ".waypoints") else f"{p.name}.plan")
     return shipped if shipped.exists() else p
 
 
@@ -281,7 +281,7 @@ class Settings:
     timeout: float = DEFAULT_TIMEOUT
     start: str = "mission-start"
     log_dir: Path = Path("runs")
-    keep_logs: bool = True
+    mcap: bool = False  # also have the controller write its MCAP flight log (controller --log)
 
     def as_dict(self) -> dict:
         return {"airframe": self.airframe or "ux5", "control_rate": self.control_rate,
@@ -320,17 +320,6 @@ def free_ports(n: int) -> list[int]:
         ports = free_udp_ports(n)
         if not {14550, 14540, 4560} & set(ports):
             return ports
-
-
-def write_plant_mission(path: Path, items: list[MissionItem]) -> None:
-    """The mission for ``tailsitter sitl --mission``: QGC WPL 110, row i = item seq i (the plant's
-    reading, mavlink_bridge/missionfile.py; no home row), latitude/longitude as degE7 exactly."""
-    lines = ["QGC WPL 110"]
-    for it in items:
-        lines.append("\t".join(str(v) for v in (
-            it.seq, it.current, it.frame, it.command, repr(it.param1), repr(it.param2), repr(it.param3),
-            repr(it.param4), f"{it.x * 1e-7:.7f}", f"{it.y * 1e-7:.7f}", repr(it.z), it.autocontinue)))
-    path.write_text("\n".join(lines) + "\n")
 
 
 def _enum_name(enum: str, value: int) -> str:
@@ -467,8 +456,6 @@ def fly(case: Case, settings: Settings) -> Result:
 def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
     m = case.mission
     home = m.mission.home
-    plant_mission = run_dir / "mission.waypoints"
-    write_plant_mission(plant_mission, m.items)
     hil, gcs_port, api_port = free_ports(3)
     common = ["--rate", repr(settings.control_rate), "--home", f"{home.lat!r},{home.lon!r},{home.alt!r}"]
     if settings.airframe:
@@ -476,7 +463,10 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
     ctrl_argv = ["controller", *common, "--controller", case.controller,
                  "--hil-url", f"udpin:127.0.0.1:{hil}", "--gcs-url", f"udpout:127.0.0.1:{gcs_port}",
                  "--api-url", f"udpout:127.0.0.1:{api_port}", "--stats", str(run_dir / "controller.json")]
-    plant_argv = ["sitl", *common, "--mission", str(plant_mission), "--url", f"udpout:127.0.0.1:{hil}",
+    if settings.mcap:
+        ctrl_argv += ["--log", str(run_dir / "controller.mcap")]
+    # The plant reads the same file (missions.plan_io, as here) to put its launcher at the start.
+    plant_argv = ["sitl", *common, "--mission", str(m.file.resolve()), "--url", f"udpout:127.0.0.1:{hil}",
                   "--log", str(run_dir / "plant.npz")]
     plant_argv += ["--no-noise"] if settings.seed is None else ["--seed", str(settings.seed)]
     res.facts["commands"] = [" ".join(["tailsitter", *a]) for a in (ctrl_argv, plant_argv)]
@@ -508,7 +498,7 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
                                                stderr=err, preexec_fn=_pdeathsig)
         hb = gcs.recv(lambda msg: msg.get_type() == "HEARTBEAT", min(15.0, left()), alive)
         if hb is None:
-            alive()
+            alive()  # the timeout, or a process that died, says so
             raise FlightError("no autopilot HEARTBEAT within 15 s")
         gcs.upload(m.items, alive)
         while True:  # arming is denied until the plant's states arrive
@@ -544,7 +534,7 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
     finally:
         _stop([procs[k] for k in ("plant", "controller") if k in procs])
         gcs.close()
-    res.facts["items_reached"] = sorted(set(gcs.reached))
+    res.facts["items_reached"] = list(gcs.reached)  # MISSION_ITEM_REACHED seqs in arrival order
     res.facts["statustext"] = gcs.statustexts
     for name in ("plant", "controller"):
         code = procs[name].returncode

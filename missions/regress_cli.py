@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import sys
 import tempfile
@@ -66,7 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"wall-time limit of one flight, s (default {DEFAULT_TIMEOUT:g})")
     r.add_argument("--jobs", type=jobs_arg, default=1, help="flights in parallel (default 1)")
     r.add_argument("--log-dir", type=Path, default=None,
-                   help="folder for each flight's logs (default runs/regress-TIME)")
+                   help="folder for each flight's logs (default runs/regress-TIME-PID)")
+    r.add_argument("--mcap", action="store_true",
+                   help="also keep the controller's MCAP flight log of each case (for tailsitter plot)")
     r.add_argument("--junit", type=Path, default=None, metavar="FILE", help="write a JUnit XML report here")
     r.add_argument("--json", action="store_true", help="print one JSON object per case instead of the table")
     r.set_defaults(func=cmd_regress)
@@ -88,15 +91,20 @@ def cmd_regress(args: argparse.Namespace) -> int:
     for f in (args.junit,):
         if f is not None and not f.parent.exists():
             raise UsageError(f"--junit: folder {f.parent} does not exist")
-    log_dir = args.log_dir or Path("runs") / time.strftime("regress-%Y%m%d-%H%M%S")
+    log_dir = args.log_dir or Path("runs") / f"{time.strftime('regress-%Y%m%d-%H%M%S')}-{os.getpid()}"
     try:
         log_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"--log-dir {log_dir}: {exc}") from None
     settings = rg.Settings(airframe=args.airframe, control_rate=args.rate,
                            seed=None if args.no_noise else args.seed, timeout=args.timeout,
-                           start=args.start, log_dir=log_dir)
+                           start=args.start, log_dir=log_dir, mcap=args.mcap)
     check_bounds = None if args.update_bounds else bounds
+    derived = {k: bounds.settings.get(k) for k in ("airframe", "control_rate", "noise", "seed")}
+    if check_bounds is not None and bounds.settings and derived != {
+            k: settings.as_dict().get(k) for k in derived}:
+        print(f"tailsitter regress: note: the bounds in {args.bounds} were derived with {derived}, this "
+              f"run uses {settings.as_dict()}", file=sys.stderr)
 
     def report(r: rg.Result) -> None:
         if check_bounds is not None:
@@ -118,6 +126,7 @@ def cmd_regress(args: argparse.Namespace) -> int:
         new = rg.update_bounds(bounds, flown, args.margin, settings.as_dict())
         tmp = Path(tempfile.mkstemp(dir=args.bounds.parent, prefix=".bounds-", suffix=".toml")[1])
         tmp.write_text(rg.bounds_text(new, command))
+        tmp.chmod(0o644)
         tmp.replace(args.bounds)
         print(f"tailsitter regress: wrote bounds of {len(flown)} cases to {args.bounds} "
               f"(measured x {args.margin:g}, rounded up)", file=sys.stderr)

@@ -87,7 +87,11 @@ def test_request_message_and_interval(gcs):
 
 
 def test_unsupported_commands(gcs):
-    assert gcs.command(ml.MAV_CMD_NAV_TAKEOFF) == ml.MAV_RESULT_UNSUPPORTED
+    assert gcs.command(ml.MAV_CMD_NAV_LAND) == ml.MAV_RESULT_UNSUPPORTED
+    n = len(gcs.statustexts)
+    assert gcs.command(ml.MAV_CMD_NAV_TAKEOFF) == ml.MAV_RESULT_DENIED  # disarmed: the launcher holds on
+    gcs.recv("STATUSTEXT", 1.0)
+    assert any("Takeoff denied: arm first" in t for t in gcs.statustexts[n:])
     gcs.mav.command_int_send(1, 1, 0, ml.MAV_CMD_DO_REPOSITION, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     ack = gcs.recv("COMMAND_ACK", 2.0, cond=lambda m: m.command == ml.MAV_CMD_DO_REPOSITION)
     assert ack.result == ml.MAV_RESULT_UNSUPPORTED
@@ -184,13 +188,13 @@ def test_malformed_packets_counted_and_ignored(gcs):
     gcs.recv("HEARTBEAT", 3.0, cond=lambda m: m.get_srcComponent() == 1)
     addr = next(iter(gcs.conn.clients))  # the controller's GCS socket
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    bad = bytearray(gcs.mav.command_long_encode(1, 1, ml.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0)
+    bad = bytearray(gcs.mav.command_long_encode(1, 1, ml.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
                     .pack(gcs.mav))
     bad[-1] ^= 0xFF  # bad checksum
     s.sendto(bytes(bad), addr)
     s.sendto(b"\xfd\x09garbage that is not mavlink", addr)
     s.close()
-    assert gcs.command(ml.MAV_CMD_NAV_TAKEOFF) == ml.MAV_RESULT_UNSUPPORTED  # still answering
+    assert gcs.command(ml.MAV_CMD_NAV_LAND) == ml.MAV_RESULT_UNSUPPORTED  # still answering
     st = gcs.recv("SYS_STATUS", 3.0, cond=lambda m: m.errors_comm >= 2)  # counted
     assert st is not None
 

@@ -6,10 +6,14 @@ import re
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
+from mavlink_bridge.missionfile import read_mission_file
 from mavlink_bridge.testing import free_udp_ports, tailsitter
+from missions.plan_io import MissionFileError
+from sitl.flightlog import read_log
 
 
 def _ports() -> list[str]:
@@ -120,3 +124,44 @@ def test_realtime_launch_with_speed_factor(tmp_path):
     assert s["mode"] == "realtime" and 245 <= s["steps"] <= 250
     assert s["plant"]["realtime_factor"] < 4.4  # paced by the wall clock: never faster than asked
     assert s["plant"]["resent"] == 0  # real time never resends: a late answer holds the input
+
+
+FILES = Path(__file__).resolve().parents[1] / "missions" / "files"
+
+
+@pytest.mark.parametrize("name", ["ascending-turn.plan", "landing.waypoints"])
+def test_launch_flies_a_mission_file_and_logs_mcap_and_tlog(tmp_path, name):
+    argv = tailsitter("launch", "--mission", str(FILES / name), "--duration", "1", "--no-noise", "--json",
+                      "--log-dir", str(tmp_path), *_ports())
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["status"] == "ok" and s["steps"] == 250 and s["mission"] == str(FILES / name)
+    assert s["controller"]["mission"]["items"] == 21  # the .waypoints home row is not an item
+    assert s["mse"]["p"] < 1e-8  # open loop, no noise: the file's reference, from its start state
+    log = read_log(s["log"])
+    assert s["log"] == str(tmp_path / "flight.mcap") and len(log["/state"]) == 251
+    assert {"/reference", "/input", "/tracking_error", "/events", "/vehicle/pose", "/paths"} <= set(log)
+    assert max(m["position"] for m in log["/tracking_error"]) < 0.05  # HIL quantisation only
+    assert any("Released from the launcher" in m["message"] for m in log["/events"])
+    assert s["tlog"] == str(tmp_path / "flight.tlog") and Path(s["tlog"]).stat().st_size > 100
+
+
+def test_mission_files_home_row_and_the_legacy_reading(tmp_path):
+    m = read_mission_file(FILES / "landing.waypoints")
+    assert len(m.items) == 21 and m.items[0].seq == 0 and (m.home.lat, m.home.lon) == (47.397742, 8.545594)
+    legacy = tmp_path / "legacy.waypoints"  # row i = item i, no home row (what missions/regress.py writes)
+    rows = ["QGC WPL 110"] + ["\t".join(str(v) for v in (
+        it.seq, 0, it.frame, it.command, it.param1, it.param2, it.param3, it.param4,
+        f"{it.x * 1e-7:.7f}", f"{it.y * 1e-7:.7f}", it.z, it.autocontinue)) for it in m.items]
+    legacy.write_text("\n".join(rows) + "\n")
+    old = read_mission_file(legacy, m.home)
+    assert [(it.seq, it.command, it.x, it.y) for it in old.items] == \
+        [(it.seq, it.command, it.x, it.y) for it in m.items]
+    bad = tmp_path / "bad.waypoints"
+    bad.write_text(legacy.read_text().replace("\t16\t", "\tsixteen\t", 1))
+    with pytest.raises(MissionFileError, match="line 2: COMMAND must be an integer"):
+        read_mission_file(bad)
+    r = subprocess.run(tailsitter("launch", "--mission", str(bad)), capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "COMMAND must be an integer" in r.stderr

@@ -95,12 +95,18 @@ def test_mission_flight(matrix, path, ctrl):
     bound = tomllib.loads(DEFAULT_BOUNDS.read_text())["missions"][path][ctrl]
     for m in METRICS:
         assert r["metrics"][m] <= bound[m], m
-    # the MAVLink lockstep flight is the in-process flight up to the wire's quantisation
+    # The MAVLink lockstep flight is the in-process flight up to the wire's quantisation (the
+    # controller sees lat/lon in degE7 ~ 1.1 cm, velocity in cm/s). Measured differences: MSE up to
+    # 3.2e-3 relative (psi-dfl-nim, acrobatic turn, q), 1e-3 typical for DFL, 1e-4 for CSFL; the max
+    # error (the t = 0 bias) 4e-6; the final error up to 8.5 mm (3.5 % of 0.25 m, acrobatic turn,
+    # psi-dfl-rim), at most 3.8 mm elsewhere. Tolerances: 1e-2; 1e-4; 10 % or 1 cm.
     local = matrix["local"][(path, ctrl)]
     assert local["steps"] == 2500
-    for m in ("mse_p", "mse_v", "mse_q", "mse_omega", "max_position_error"):
-        assert r["metrics"][m] == pytest.approx(local[m], rel=1e-3), m
-    assert r["metrics"]["final_position_error"] == pytest.approx(local["final_position_error"], rel=0.1, abs=2e-3)
+    for m in ("mse_p", "mse_v", "mse_q", "mse_omega"):
+        assert r["metrics"][m] == pytest.approx(local[m], rel=1e-2), m
+    assert r["metrics"]["max_position_error"] == pytest.approx(local["max_position_error"], rel=1e-4)
+    assert r["metrics"]["final_position_error"] == pytest.approx(local["final_position_error"], rel=0.1,
+                                                                  abs=0.01)
     # the eq-28 initial bias of seed 0 is there (10 m position std): MSE_p is tens of m^2
     assert 20 < r["metrics"]["mse_p"] < 100 and r["metrics"]["final_position_error"] < 0.5
 
@@ -166,10 +172,20 @@ def test_failure_to_fly_is_a_junit_error(tmp_path):
 
 
 def test_missing_bounds_fail(tmp_path):
+    """The .waypoints file started as MAVSDK does (DO_SET_MODE): flown to its end, but unbounded."""
     bounds = tmp_path / "bounds.toml"
     bounds.write_text('[missions.landing]\npath = "landing"\n')
-    r = _run("landing", "--controllers", "csfl", "--bounds", str(bounds), "--log-dir", str(tmp_path))
+    r = _run(str(FILES_DIR / "landing.waypoints"), "--controllers", "csfl", "--start", "set-mode",
+             "--bounds", str(bounds), "--json", "--log-dir", str(tmp_path))
     assert r.returncode == 1 and "no bounds for landing / csfl" in r.stderr
+    case = _cases(r.stdout)[("landing", "csfl")]
+    assert case["status"] == "failed" and case["facts"]["items_reached"] == list(range(21))
+    assert case["facts"]["steps_expected"] == 2500 and 20 < case["metrics"]["mse_p"] < 100
+
+
+def _write(d: Path, name: str, text: str) -> Path:
+    (d / name).write_text(text)
+    return d / name
 
 
 def _bad_plan(tmp_path: Path) -> Path:
@@ -182,9 +198,8 @@ def _bad_plan(tmp_path: Path) -> Path:
 
 @pytest.mark.parametrize("make, argv, message", [
     (lambda d: d / "nope.plan", (), "no such mission file"),
-    (lambda d: (d / "x.plan").write_text("{not json") and d / "x.plan", (), "x.plan"),
-    (lambda d: (d / "x.waypoints").write_text("QGC WPL 110\n0\t1\t0\t16\n") and d / "x.waypoints", (),
-     "line 2"),
+    (lambda d: _write(d, "x.plan", "{not json"), (), "x.plan"),
+    (lambda d: _write(d, "x.waypoints", "QGC WPL 110\n0\t1\t0\t16\n"), (), "line 2"),
     (_bad_plan, (), "MAV_CMD_NAV_TAKEOFF"),
     (lambda d: FILES_DIR / "landing.plan", ("--controllers", "psi-dfl-rim"), "no (mission, controller) pair"),
     (lambda d: FILES_DIR / "landing.plan", ("--controllers", "pid"), "unknown controller pid"),

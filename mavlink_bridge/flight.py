@@ -1,0 +1,118 @@
+"""The reference flown in one flight: a chain of segments switched in flight (no MAVLink here).
+
+A flight starts at the release from the launcher with one segment (the analytic path, the
+uploaded mission, or a loiter from the launch state) and grows a new segment at every switch:
+pause (a loiter), resume (the remaining items), a new mission uploaded in flight. Each new segment
+starts at the switch time ``t0`` from the current reference state sigma_d(t0), matched up to p''''
+and psi'' (``missions.reference.build_reference(start=...)`` / ``loiter_reference(start=...)``), so
+the flat input Upsilon[sigma_d] -- and the controller's output -- has no jump at the switch. The
+controller is built once, at the release, with this object as its reference; it keeps its own
+state (the DFL's dynamic extension, the RIM iterate) across switches.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.flat import FlatOutput
+from missions.items import MAV_CMD_DO_CHANGE_SPEED, MissionError, MissionItem
+from missions.reference import (
+    DEFAULT_CRUISE_SPEED,
+    DEFAULT_LOITER_RADIUS,
+    build_reference,
+    loiter_reference,
+)
+from sitl.airframe import Airframe
+from sitl.geodesy import Home
+
+PATH, MISSION, LOITER = "path", "mission", "loiter"
+
+
+@dataclass
+class Segment:
+    t0: float
+    ref: object  # anything with sigma(t)
+    kind: str  # PATH, MISSION or LOITER
+
+
+class FlightReference:
+    """sigma_d(t) of the segment active at t (the last one that starts at or before t)."""
+
+    def __init__(self, ref: object, kind: str, t0: float = 0.0) -> None:
+        self.segments = [Segment(t0, ref, kind)]
+
+    @property
+    def current(self) -> Segment:
+        return self.segments[-1]
+
+    def segment_at(self, t: float) -> Segment:
+        for seg in reversed(self.segments):
+            if t >= seg.t0 - 1e-9:
+                return seg
+        return self.segments[0]
+
+    def sigma(self, t: float) -> FlatOutput:
+        return self.segment_at(t).ref.sigma(t)  # type: ignore[attr-defined]
+
+    def switch(self, t0: float, ref: object, kind: str) -> None:
+        """From ``t0`` on, fly ``ref`` (replaces any segment that would start at or after ``t0``)."""
+        while len(self.segments) > 1 and self.segments[-1].t0 >= t0 - 1e-9:
+            self.segments.pop()
+        self.segments.append(Segment(t0, ref, kind))
+
+
+def loiter_from(start: FlatOutput, t0: float, airframe: Airframe,
+                radius: float = DEFAULT_LOITER_RADIUS) -> object:
+    """A counter-clockwise level loiter entered smoothly from the flat state ``start`` at ``t0``.
+
+    The circle is tangent to the start's horizontal velocity (its center ``radius`` to the left),
+    at the start's altitude, flown at the start's speed (else 1.1, 1.25 times it, else the default
+    cruise speed: the first one whose join is feasible). ``MissionError`` if none is.
+    """
+    p = np.asarray(start.p, dtype=float)
+    vh = p[1, :2]
+    if np.linalg.norm(vh) > 0.5:
+        heading = math.atan2(vh[1], vh[0])
+    else:
+        heading = float(start.psi[0])
+    center = p[0, :2] + radius * np.array([-math.sin(heading), math.cos(heading)])
+    speed = max(float(np.linalg.norm(p[1])), 0.25 * DEFAULT_CRUISE_SPEED)
+    first: MissionError | None = None
+    for v in (speed, 1.1 * speed, 1.25 * speed, DEFAULT_CRUISE_SPEED):
+        try:
+            return loiter_reference(center, radius, v, float(p[0, 2]), airframe, start=start, t0=t0)
+        except MissionError as exc:
+            first = first or exc
+    assert first is not None
+    raise first
+
+
+def speed_before(items: tuple[MissionItem, ...] | list[MissionItem], index: int) -> float:
+    """The speed in effect when item ``index`` starts: the last DO_CHANGE_SPEED before it."""
+    speed = DEFAULT_CRUISE_SPEED
+    for it in items[:index]:
+        if it.command == MAV_CMD_DO_CHANGE_SPEED and it.param2 > 0 and math.isfinite(it.param2):
+            speed = float(it.param2)
+    return speed
+
+
+def mission_from(items: tuple[MissionItem, ...] | list[MissionItem], index: int, home: Home,
+                 airframe: Airframe, start: FlatOutput, t0: float) -> object:
+    """The reference that flies ``items[index:]`` from the flat state ``start`` at ``t0``."""
+    if not 0 <= index < len(items):
+        raise MissionError(None, f"no item {index} to fly (the mission has {len(items)})")
+    return build_reference(list(items[index:]), home, airframe, start=start, t0=t0,
+                           cruise_speed=speed_before(items, index))
+
+
+def jet_of_state(xi: np.ndarray) -> FlatOutput:
+    """A flat state from a measured state alone: position, velocity, heading; no acceleration."""
+    p = np.zeros((5, 3))
+    p[0] = xi[0:3]
+    p[1] = xi[6:9]
+    vh = xi[6:8]
+    psi = math.atan2(vh[1], vh[0]) if np.linalg.norm(vh) > 0.5 else float(xi[3])
+    return FlatOutput(p, np.array([psi, 0.0, 0.0]))

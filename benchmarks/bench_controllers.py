@@ -79,6 +79,36 @@ def bench(name: str, path: str, duration: float, seed: int, rate: float, repeat:
     }
 
 
+def inverse_only_speedup(inverse: str, path: str, rate: float, points: int = 200) -> float:
+    """NIM's inverse (scipy root) against RIM's (explicit part, k'', and the eq-21 update), timed
+    on the same reference states, interleaved so that machine load hits both alike."""
+    from controller.dfl import DFL
+    from controller.flat import flat_input, flat_state
+
+    if f"{inverse}-dfl-nim" not in ALLOCATION[path]:
+        path = next(p for p, cs in ALLOCATION.items() if f"{inverse}-dfl-nim" in cs)
+    af = load_airframe()
+    ref = get_path(path)
+    nim, rim = DFL(ref, af, rate, inverse, "nim"), DFL(ref, af, rate, inverse, "rim")
+    t_nim = t_rim = 0
+    for k in range(points):
+        s = ref.sigma(k / rate)
+        xi, u = flat_state(s, af), flat_input(s, af)
+        w = nim._measured(xi)
+        w[nim.inv.gamma_idx] = nim.gamma
+        t0 = time.perf_counter_ns()
+        nim._solve_nim(w)
+        t1 = time.perf_counter_ns()
+        w = rim._measured(xi)
+        w[rim.inv.gamma_idx] = rim.gamma
+        k2, dk, J, Fa_inv = rim._solve_rim(w)
+        rim._advance_lambda(xi, u, w, s.p[4], k2, dk, J, Fa_inv)
+        t2 = time.perf_counter_ns()
+        t_nim += t1 - t0
+        t_rim += t2 - t1
+    return t_nim / t_rim
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--path", default="ascending-turn", choices=PATH_NAMES,
@@ -120,10 +150,20 @@ def main(argv: list[str] | None = None) -> int:
             dash = "-"
             print(f"{r['controller']:<16} {r['path']:<15} {dash:>10} {dash:>9} {dash:>9} {dash:>10}  "
                   f"{r['status']}")
+    by_name = {r["controller"]: r for r in rows if "step_median_us" in r}
+    speedups = {}
+    for inverse in ("psi", "theta"):
+        nim, rim = by_name.get(f"{inverse}-dfl-nim"), by_name.get(f"{inverse}-dfl-rim")
+        if nim and rim:
+            speedups[inverse] = {"step": nim["step_median_us"] / rim["step_median_us"],
+                                 "inverse_only": inverse_only_speedup(inverse, args.path, args.rate)}
+            print(f"RIM speed-up over NIM ({inverse}-DFL), median step: "
+                  f"{speedups[inverse]['step']:.2f}x; the inverse alone: "
+                  f"{speedups[inverse]['inverse_only']:.2f}x")
     print(json.dumps({"benchmark": "controllers", "python": platform.python_version(),
                       "machine": platform.machine(), "control_rate": args.rate,
                       "duration": args.duration, "seed": args.seed, "repeat": args.repeat,
-                      "results": rows}))
+                      "results": rows, "rim_speedup_over_nim": speedups}))
     return 0
 
 

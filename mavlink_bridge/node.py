@@ -150,6 +150,7 @@ class Autopilot:
         self.controller_params: dict[str, float] | None = None
         self._deferred: dict | None = None  # a start/resume waiting on the loiter for a feasible join
         self._retrying = False
+        self.stop_requested = False
         self.log = None
         if cfg.log is not None:
             from sitl.flightlog import FlightLog
@@ -702,7 +703,7 @@ class Autopilot:
         socks = [hil_sock] + [link.sock for link in self.gcs_links]
         by_fd = {link.sock.fileno(): link for link in self.gcs_links}
         next_tick = time.monotonic()
-        while True:
+        while not self.stop_requested:
             now = time.monotonic()
             if now >= next_tick:
                 self.tick(now)
@@ -753,8 +754,13 @@ class Autopilot:
 
 
 def run_autopilot(ap: Autopilot, stats_path: Path | None = None) -> int:
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    def request_stop(signum: int, frame: object) -> None:
+        # Only a flag: the loop stops between two messages, never inside a log write (a Stop
+        # raised there would leave half an MCAP record before the footer).
+        ap.stop_requested = True
+
+    signal.signal(signal.SIGTERM, request_stop)
+    signal.signal(signal.SIGINT, request_stop)
     try:
         ap.run()
     except (Stop, KeyboardInterrupt):

@@ -35,7 +35,8 @@ PAUSED, ACTIVE, COMPLETE, NOT_STARTED = (ml.MISSION_STATE_PAUSED, ml.MISSION_STA
                                          ml.MISSION_STATE_COMPLETE, ml.MISSION_STATE_NOT_STARTED)
 
 
-def _ahead(gcs: GroundStation, n: int, first_s: float = 2.5, step_s: float = 1.0) -> list[MissionItem]:
+def _ahead(gcs: GroundStation, n: int, first_s: float = 2.5, step_s: float = 1.0,
+           speed: float | None = None) -> list[MissionItem]:
     """A DO_CHANGE_SPEED to the current speed, then ``n`` waypoints straight ahead of the current
     reference (POSITION_TARGET_LOCAL_NED), one per second of flight (the reference builder needs
     them dense to start from a turning state: docs/ground-stations.md, "In flight")."""
@@ -43,8 +44,10 @@ def _ahead(gcs: GroundStation, n: int, first_s: float = 2.5, step_s: float = 1.0
     assert sp is not None
     p = np.array([sp.y, sp.x, -sp.z])  # NED -> the paper's ENU
     v = np.array([sp.vy, sp.vx, 0.0])
-    speed = float(np.linalg.norm(v))
-    assert speed > 5.0
+    assert np.linalg.norm(v) > 5.0
+    if speed is None:
+        speed = float(np.linalg.norm(v))
+    v *= speed / np.linalg.norm(v)
     items = [MissionItem(seq=0, frame=ml.MAV_FRAME_MISSION, command=ml.MAV_CMD_DO_CHANGE_SPEED, param1=1.0,
                          param2=speed, param3=-1.0)]
     for k in range(1, n + 1):
@@ -112,7 +115,7 @@ def flight(tmp_path_factory):
         seen["resumed2"] = _current(gcs, lambda m: m.mission_state == ACTIVE)
         gcs.drain(0.2)
         # 4. a new upload in flight replaces the mission, flown from its item 0
-        c = _ahead(gcs, 6)
+        c = _ahead(gcs, 6, speed=b[0].param2)  # at B's speed (the reference may be slowing down)
         n_texts, n_reached = len(gcs.statustexts), len(gcs.reached)
         assert gcs.upload(c) == 0, gcs.statustexts[-3:]
         seen["upload"] = _current(gcs, lambda m: m.mission_state == ACTIVE and m.total == 7)

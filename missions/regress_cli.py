@@ -14,7 +14,7 @@ from pathlib import Path
 
 from controller.registry import CONTROLLER_NAMES
 from sitl.airframe import load_airframe
-from sitl.cliutil import UsageError, positive, seed_arg
+from sitl.cliutil import UsageError, positive, positive_int, seed_arg
 
 
 def controllers_arg(text: str) -> list[str]:
@@ -24,16 +24,6 @@ def controllers_arg(text: str) -> list[str]:
         raise argparse.ArgumentTypeError(f"unknown controller {', '.join(bad) or repr(text)}; choose from "
                                          f"{', '.join(CONTROLLER_NAMES)} (comma-separated)")
     return names
-
-
-def jobs_arg(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"jobs must be a positive integer, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"jobs must be a positive integer, got {text!r}")
-    return n
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -65,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "DO_SET_MODE to PX4 Auto/Mission (MAVSDK)")
     r.add_argument("--timeout", type=positive("timeout"), default=DEFAULT_TIMEOUT,
                    help=f"wall-time limit of one flight, s (default {DEFAULT_TIMEOUT:g})")
-    r.add_argument("--jobs", type=jobs_arg, default=1, help="flights in parallel (default 1)")
+    r.add_argument("--jobs", type=positive_int("jobs"), default=1, help="flights in parallel (default 1)")
     r.add_argument("--log-dir", type=Path, default=None,
                    help="folder for each flight's logs (default runs/regress-TIME-PID)")
     r.add_argument("--mcap", action="store_true",

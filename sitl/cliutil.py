@@ -33,11 +33,27 @@ def positive(kind: str):
     return parse
 
 
-def seed_arg(text: str) -> int:
-    try:
-        val = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
-    if val < 0:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}")
-    return val
+def integer(kind: str, minimum: int):
+    """Parser of an integer ``kind`` that must be at least ``minimum``."""
+    what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+    if minimum == 0:
+        what = "a non-negative integer"
+
+    def parse(text: str) -> int:
+        try:
+            val = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{kind} must be {what}, got {text!r}") from None
+        if val < minimum:
+            raise argparse.ArgumentTypeError(f"{kind} must be {what}, got {text!r}")
+        return val
+
+    return parse
+
+
+def positive_int(kind: str):
+    """Parser of an integer ``kind`` >= 1."""
+    return integer(kind, 1)
+
+
+seed_arg = integer("seed", 0)

@@ -10,7 +10,7 @@ from pathlib import Path
 from controller.registry import CLOSED_LOOP
 from missions.paths import PATH_NAMES
 from sitl.airframe import load_airframe
-from sitl.cliutil import UsageError, positive, seed_arg
+from sitl.cliutil import UsageError, positive, positive_int, seed_arg
 from sitl.experiment import (
     DEFAULT_RUNS,
     DEFAULT_SAVE_EVERY,
@@ -21,19 +21,6 @@ from sitl.experiment import (
 )
 from sitl.plant import DEFAULT_PHYSICS_RATE
 from sitl.simulate import DEFAULT_CONTROL_RATE
-
-
-def positive_int(kind: str):
-    def parse(text: str) -> int:
-        try:
-            val = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{kind} must be a positive integer, got {text!r}") from None
-        if val < 1:
-            raise argparse.ArgumentTypeError(f"{kind} must be a positive integer, got {text!r}")
-        return val
-
-    return parse
 
 
 def name_list(text: str) -> list[str]:

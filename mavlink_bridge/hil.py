@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from sitl import wire
 
@@ -33,6 +34,7 @@ class HilStats:
     stale: int = 0  # states older than the last one answered, ignored
     controller_errors: int = 0
     plant_restarts: int = 0
+    bad_states: int = 0  # states with non-finite fields: answered with the held input
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -67,10 +69,21 @@ class HilService:
             return
         if self._psi_hint is None:
             self._psi_hint = ap.psi_hint()
-        xi = wire.hil_to_state(msg, ap.home, self._psi_hint)
-        self._psi_hint = float(xi[3])
-        self.last_msg, self.xi, self.last_usec = msg, xi, usec
-        u = ap.control(usec, xi)
+        try:
+            xi = wire.hil_to_state(msg, ap.home, self._psi_hint)
+            problem = None if np.all(np.isfinite(xi)) else "is not finite"
+        except ValueError as exc:  # e.g. a zero or NaN quaternion
+            problem = f"is not valid ({exc})"
+        if problem is not None:  # a bad state: answer with the held input, keep the last good
+            self.stats.bad_states += 1
+            if self.stats.bad_states == 1:
+                ap.statustext(mavlink.MAV_SEVERITY_WARNING, f"HIL state {problem}: input held")
+            u = ap.flight.u if ap.live and ap.flight is not None else None
+            self.last_usec = usec
+        else:
+            self._psi_hint = float(xi[3])
+            self.last_msg, self.xi, self.last_usec = msg, xi, usec
+            u = ap.control(usec, xi)
         mode = MODE_CUSTOM | (MODE_AUTO if ap.in_mission else 0) | (MODE_ARMED if u is not None else 0)
         controls = wire.input_to_controls(u if u is not None else np.zeros(4), ap.controller_airframe)
         flags = 0 if ap.realtime else HIL_FLAG_LOCKSTEP

@@ -69,6 +69,7 @@ class PlantStats:
     missed: int = 0  # real time: steps whose answer was not there by the next tick
     duplicates: int = 0  # second answers for the current step, ignored
     bad_packets: int = 0
+    bad_inputs: int = 0  # answers with non-finite controls (the last input was held)
     release_usec: int | None = None
     flight_wall_s: float = 0.0
     diverged: str | None = None
@@ -84,6 +85,7 @@ class PlantStats:
             "missed": self.missed,
             "duplicates": self.duplicates,
             "bad_packets": self.bad_packets,
+            "bad_inputs": self.bad_inputs,
             "release_usec": self.release_usec,
             "flight_wall_s": self.flight_wall_s,
             "steps_per_s": self.steps / self.flight_wall_s if self.flight_wall_s > 0 else None,
@@ -180,6 +182,13 @@ class PlantProcess:
     def _apply(self, m: object, rtt: float) -> None:
         """Use the answer ``m`` for the current step: release, or step, or stay held."""
         u = wire.controls_to_input(m.controls, self.airframe)  # type: ignore[attr-defined]
+        if not np.all(np.isfinite(u)):  # a bad answer: hold the last input, say so once
+            self.stats.bad_inputs += 1
+            if self.stats.bad_inputs == 1:
+                print(f"tailsitter sitl: non-finite HIL_ACTUATOR_CONTROLS for time_usec "
+                      f"{int(m.time_usec)} ({u.tolist()}): holding the last input",  # type: ignore[attr-defined]
+                      file=sys.stderr, flush=True)
+            u = self.u_last
         armed = bool(m.mode & SAFETY_ARMED)  # type: ignore[attr-defined]
         answered = int(m.time_usec)  # type: ignore[attr-defined]
         self._applied_usec = max(self._applied_usec, answered)

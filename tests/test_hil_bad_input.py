@@ -67,7 +67,8 @@ def test_controller_holds_the_input_on_a_non_finite_state():
         # The controller went on from its last good state: its input is the flight's, near the
         # feed-forward at t = 8 ms (not a NaN-poisoned internal state).
         u = wire.controls_to_input(nxt.controls, AF)
-        assert np.all(np.isfinite(u)) and abs(u[0] + u[1] - sum(wire.controls_to_input(live.controls, AF)[:2])) < 0.5
+        u_live = wire.controls_to_input(live.controls, AF)
+        assert np.all(np.isfinite(u)) and abs(u[0] + u[1] - u_live[0] - u_live[1]) < 0.5
         gcs.recv("STATUSTEXT", 3.0, cond=lambda m: "HIL state is not" in m.text)
         assert any("HIL state is not" in t for t in gcs.statustexts)
     finally:

@@ -69,3 +69,22 @@ def test_saturation_counted_with_realistic_airframe():
     summary = json.loads(r.stdout)
     # The landing needs negative total thrust for t < 1.04 s: every step of that second clips.
     assert summary["saturated_steps"]["T1"] == 250 and summary["saturated_steps"]["T2"] == 250
+
+
+def test_model_mismatch_plant_and_controller_airframes(tmp_path):
+    """The plant and the controller load different airframe files: a 10 % heavier model than the
+    plant makes the same controller track measurably worse (the mismatch is really applied)."""
+    from sitl.airframe import DEFAULT_AIRFRAME
+
+    heavy = tmp_path / "heavy.toml"
+    heavy.write_text(DEFAULT_AIRFRAME.read_text().replace("m = 2.5 ", "m = 2.75 ").replace(
+        'name = "ux5"', 'name = "ux5-heavy"'))
+    args = ["sim", "--path", "ascending-turn", "--controller", "csfl", "--no-noise", "--duration", "3",
+            "--json"]
+    same = json.loads(run(*args).stdout)
+    r = run(*args, "--controller-airframe", str(heavy))
+    assert r.returncode == 0, r.stderr
+    mism = json.loads(r.stdout)
+    assert mism["controller_airframe"] == "ux5-heavy" and mism["plant_airframe"] == "ux5"
+    assert mism["max_position_error"] > 100 * same["max_position_error"]
+    assert mism["max_position_error"] < 5.0  # and the loop still holds it

@@ -5,7 +5,9 @@ The position is a minimum-crackle spline: one 9th-order polynomial per leg, cont
 yaw is a minimum-jerk spline (5th order, continuous up to the 4th derivative). Both are solved as one
 sparse square linear system (the optimality conditions of the minimum-derivative problem). Free ends
 take the natural boundary conditions, so a mission drawn from a smooth path (the paper's) starts at
-that path's speed; a given ``start`` state is matched up to p'''' and psi''.
+that path's speed; a given ``start`` state is matched up to p'''' and psi''. Where legs are long
+(>= VEL_FREE_LEG, a hand-drawn sparse mission) the waypoint velocities are constrained: along the
+bisector of the legs at intermediate waypoints, onto the end loiter at the last one.
 
 Every reference is checked at build time against the flat maps: a leg where Upsilon[sigma] is
 undefined (``SingularFlatMapError``) or leaves the airframe's input limits raises ``MissionError``
@@ -45,9 +47,14 @@ DEFAULT_LOITER_RADIUS = 50.0  # m, the paper's R; a loiter item with param3 = 0 
 LOITER_KNOTS_PER_TURN = 12  # spline knots per loiter turn (the circle is met to < 1 cm)
 CHECK_DT = 0.1  # s, feasibility sampling step (and at least CHECK_PER_LEG samples per leg)
 CHECK_PER_LEG = 12
+CHECK_JUMP = 0.1  # a larger input change (fraction of its range) between samples is sampled finer
+CHECK_REFINE = 8
+CHECK_MIN_DT = 1e-3  # s
 POS_ORDER = 5  # minimum-crackle: 9th-order legs, continuous to the 8th derivative
 TAU_C = 3.0  # s: legs longer than this are shaped by the acceleration term (solve_qp_spline)
 ACCEL_WEIGHT = TAU_C**-6
+STRETCH_FACTORS = (1.25, 1.5)  # leg-time factors tried when the mission at its speeds is infeasible
+VEL_FREE_LEG = TAU_C  # s: a waypoint next to a leg this short keeps the spline's free velocity
 PSI_SAMPLE_DT = 1.0  # s: yaw knots inside a leg flown with heading along the path (NaN yaw)
 PSI_ORDER = 3  # minimum-jerk: 5th-order legs, continuous to the 4th derivative
 INPUT_NAMES = ("T1", "T2", "delta1", "delta2")
@@ -184,11 +191,13 @@ def solve_qp_spline(
     degree: int = 9,
     continuity: int = 4,
     weights: dict[int, float] | None = None,
+    velocities: dict[int, np.ndarray] | None = None,
 ) -> PiecewisePoly:
     """Piecewise polynomials through ``values`` at ``knots`` minimising Σ_k w_k ∫|d^k p/dt^k|^2.
 
     A quadratic program with equality constraints (interpolation, continuity of derivatives
-    1..``continuity`` at interior knots, ``start``/``end`` derivatives 1..len if given) solved as
+    1..``continuity`` at interior knots, ``start``/``end`` derivatives 1..len if given, the first
+    derivative ``velocities[i]`` at knot i, 0 < i <= legs, if given) solved as
     its linear KKT system. The default cost is crackle plus a weak acceleration term,
     ``ACCEL_WEIGHT`` = 1 / TAU_C^6: crackle dominates on legs shorter than TAU_C (densely
     sampled paths are followed as by the minimum-crackle spline), acceleration on longer ones (a
@@ -248,6 +257,16 @@ def solve_qp_spline(
         base = (legs - 1) * order
         for j in range(1, len(en) + 1):
             row([(base + n, fall[j][n]) for n in range(j, order)], en[j - 1] * h[-1] ** j)
+    for i, vel in (velocities or {}).items():
+        if not 0 < i <= legs:
+            raise ValueError(f"a velocity constraint needs an interior or the last knot, got {i}")
+        if i == legs and end is not None:
+            raise ValueError("the last knot's velocity is already fixed by end")
+        if i < legs:  # p_i'(0) = v (p_{i-1}' is tied to it by continuity)
+            row([(i * order + 1, 1.0)], np.asarray(vel, dtype=float) * h[i])
+        else:
+            row([((legs - 1) * order + n, fall[1][n]) for n in range(1, order)],
+                np.asarray(vel, dtype=float) * h[-1])
     m = len(rhs)
     A = sp.csr_matrix((vals, (rows, cols)), shape=(m, nvar))
     K = sp.bmat([[H, A.T], [A, None]], format="csc")
@@ -350,22 +369,41 @@ def _check_feasible(ref, t_a: float, t_b: float, airframe: Airframe, knots: np.n
             ts.extend(np.linspace(a, b, CHECK_PER_LEG + 1)[1:-1])
     ts.extend(extra_times)
     lo, hi = np.array(airframe.input_min), np.array(airframe.input_max)
-    for t in sorted(ts):
-        seq, what = name_of(t)
-        try:
-            u = flat_input(ref.sigma(t), airframe)
-        except SingularFlatMapError as exc:
-            raise MissionError(seq, f"{what}: at t = {t:.2f} s the reference has no flat inverse: {exc}; "
-                               "fly it faster or space the waypoints further apart") from None
-        if not np.all(np.isfinite(u)):
-            raise MissionError(seq, f"{what}: at t = {t:.2f} s the flat input is not finite")
-        bad = np.nonzero((u < lo) | (u > hi))[0]
-        if len(bad):
-            k = int(bad[0])
-            raise MissionError(
-                seq, f"{what}: at t = {t:.2f} s the reference needs {INPUT_NAMES[k]} = {u[k]:.4g}, outside "
-                f"the airframe {airframe.name!r} limits [{lo[k]:.4g}, {hi[k]:.4g}]; lower the speed, smooth "
-                "the turn or align the yaw (param4) with the path")
+    span = np.where(np.isfinite(hi - lo) & (hi > lo), hi - lo, 1.0)
+    ts = sorted(ts)
+    us = [_checked_input(ref, t, airframe, lo, hi, name_of) for t in ts]
+    # A narrow spike (near a singularity of the flat map) can fall between two samples: where the
+    # input moves by more than CHECK_JUMP of its range between neighbours, sample that interval
+    # CHECK_REFINE times finer, down to CHECK_MIN_DT.
+    stack = [(ts[j], ts[j + 1], us[j], us[j + 1]) for j in range(len(ts) - 1)]
+    while stack:
+        a, b, ua, ub = stack.pop()
+        if b - a <= CHECK_MIN_DT or np.max(np.abs(ub - ua) / span) <= CHECK_JUMP:
+            continue
+        sub = np.linspace(a, b, CHECK_REFINE + 1)
+        usub = [ua] + [_checked_input(ref, t, airframe, lo, hi, name_of) for t in sub[1:-1]] + [ub]
+        stack.extend((sub[j], sub[j + 1], usub[j], usub[j + 1]) for j in range(CHECK_REFINE))
+
+
+def _checked_input(ref, t: float, airframe: Airframe, lo: np.ndarray, hi: np.ndarray,
+                   name_of) -> np.ndarray:
+    """flat_input(ref.sigma(t)), or ``MissionError`` if undefined, not finite or out of limits."""
+    seq, what = name_of(t)
+    try:
+        u = flat_input(ref.sigma(t), airframe)
+    except SingularFlatMapError as exc:
+        raise MissionError(seq, f"{what}: at t = {t:.2f} s the reference has no flat inverse: {exc}; "
+                           "fly it faster or space the waypoints further apart") from None
+    if not np.all(np.isfinite(u)):
+        raise MissionError(seq, f"{what}: at t = {t:.2f} s the flat input is not finite")
+    bad = np.nonzero((u < lo) | (u > hi))[0]
+    if len(bad):
+        k = int(bad[0])
+        raise MissionError(
+            seq, f"{what}: at t = {t:.2f} s the reference needs {INPUT_NAMES[k]} = {u[k]:.4g}, outside "
+            f"the airframe {airframe.name!r} limits [{lo[k]:.4g}, {hi[k]:.4g}]; lower the speed, smooth "
+            "the turn or align the yaw (param4) with the path")
+    return u
 
 
 def loiter_reference(
@@ -473,6 +511,9 @@ class _Knot:
     p: np.ndarray
     psi: float  # NaN: heading along the path
     seq: int | None  # the item this knot reaches (None: an intermediate loiter knot / the start)
+    speed: float = math.nan  # the speed of the leg into this knot (m/s)
+    waypoint: bool = False  # a MAV_CMD_NAV_WAYPOINT's position (its velocity may be constrained)
+    tangent: np.ndarray | None = None  # a loiter entry: the circle's velocity there
 
 
 class MissionReference:
@@ -529,6 +570,49 @@ def _leg_error(items_by_seq: dict[int, MissionItem], knots: list[_Knot]):
         return None, "the mission's last leg"
 
     return name_of
+
+
+def _straight_jet(a: _Knot, b: _Knot, speed: float) -> np.ndarray:
+    """p'..p'''' of straight flight from ``a`` to ``b`` at ``speed``: (v u, 0, 0, 0)."""
+    d = b.p - a.p
+    jet = np.zeros((4, 3))
+    jet[0] = speed * d / np.linalg.norm(d)
+    return jet
+
+
+def _waypoint_velocities(knots: list[_Knot], free_first: bool,
+                         min_leg: float = VEL_FREE_LEG) -> dict[int, np.ndarray]:
+    """Velocity constraints at the intermediate waypoint knots of a sparse mission.
+
+    An intermediate waypoint whose legs both last at least ``min_leg`` is passed at the mean
+    of their speeds along the bisector of the incoming and outgoing leg directions (docs/missions.md);
+    a loiter's entry knot after such a leg at the circle's velocity.
+    Waypoints next to a shorter leg (a densely sampled path, the shipped missions) keep the spline's
+    free velocity, and so does a turn back of more than about 170 degrees (no bisector).
+    ``free_first``: leave knot 1 (the first waypoint after a start state) free.
+    """
+    out: dict[int, np.ndarray] = {}
+    for i in range(1, len(knots) - 1):
+        k = knots[i]
+        if (i == 1 and free_first) or k.t - knots[i - 1].t < min_leg:
+            continue
+        if k.tangent is not None:  # a loiter entered along its circle after a long leg
+            out[i] = k.tangent
+            continue
+        if not k.waypoint:
+            continue
+        d_in = k.p - knots[i - 1].p
+        u_in = d_in / np.linalg.norm(d_in)
+        nxt = knots[i + 1]
+        if nxt.t - k.t < min_leg:
+            continue
+        d_out = nxt.p - k.p
+        bis = u_in + d_out / np.linalg.norm(d_out)
+        nb = float(np.linalg.norm(bis))
+        if nb < 0.1:
+            continue
+        out[i] = 0.5 * (k.speed + nxt.speed) * bis / nb
+    return out
 
 
 def _reach_time(pos: PiecewisePoly, t_a: float, t_b: float, target: np.ndarray, radius: float) -> float:
@@ -639,7 +723,7 @@ def build_reference(
             ph = ph_end + direction * k * dphi
             p = np.array([center[0] + radius * math.cos(ph), center[1] + radius * math.sin(ph), z])
             knots.append(_Knot(knots[-1].t + radius * dphi / sp_lo, p, heading_end + direction * k * dphi,
-                               seq if k == n_x else None))
+                               seq if k == n_x else None, sp_lo))
         reached[seq] = knots[-1].t
 
     for it in fly:
@@ -689,7 +773,7 @@ def build_reference(
                 reached[it.seq] = t0
             else:
                 t = knots[-1].t + leg_time(pos, it)
-                knots.append(_Knot(t, pos, psi, it.seq))
+                knots.append(_Knot(t, pos, psi, it.seq, speed, True))
                 reached[it.seq] = t
                 accept[it.seq] = (len(knots) - 1, acc)
             for s in pending:
@@ -727,7 +811,8 @@ def build_reference(
                           pos[2]])
         heading = ph_in + direction * math.pi / 2
         t_in = knots[-1].t + leg_time(entry, it)
-        knots.append(_Knot(t_in, entry, heading, None))
+        knots.append(_Knot(t_in, entry, heading, None, speed, False,
+                           speed * np.array([math.cos(heading), math.sin(heading), 0.0])))
         if it.command == MAV_CMD_NAV_LOITER_UNLIM:
             knots[-1].seq = it.seq
             reached[it.seq] = t_in
@@ -742,7 +827,7 @@ def build_reference(
             ph = ph_in + direction * k * dphi
             p = np.array([center[0] + radius * math.cos(ph), center[1] + radius * math.sin(ph), pos[2]])
             knots.append(_Knot(knots[-1].t + radius * dphi / speed, p,
-                               heading + direction * k * dphi, it.seq if k == n else None))
+                               heading + direction * k * dphi, it.seq if k == n else None, speed))
         reached[it.seq] = knots[-1].t
         open_loiter = (center, radius, direction, pos[2], ph_in + direction * n * dphi,
                        heading + direction * n * dphi, it.seq, speed)
@@ -754,84 +839,125 @@ def build_reference(
         raise MissionError(knots[0].seq, "the mission has a single position and no start state: "
                            "nothing to fly (give a start state or a second waypoint)")
 
-    times = np.array([k.t for k in knots])
-    P = np.array([k.p for k in knots])
-    end_p = end_psi_d = None
-    if end_circle is not None:
-        center, radius, direction, seq_u, ph_in, sp_u = end_circle
-        pe, psie = _circle_jet(center, radius, direction, sp_u, P[-1, 2], ph_in, 0.0)
-        end_p, end_psi_d = pe[1:5], psie[1:3].reshape(2, 1)
-    pos_poly = solve_qp_spline(times, P, start=None if start is None else np.asarray(start.p)[1:5],
-                            end=end_p)
-    # Yaw knots: explicit yaws as given; NaN ones along the path's horizontal velocity, sampled at
-    # the knot and every PSI_SAMPLE_DT inside the leg into it (so the yaw follows the heading
-    # between waypoints too). Each knot is unwrapped onto the shortest turn from the previous one.
-    psi_t: list[float] = []
-    psi_v: list[float] = []
-    prev_psi: float | None = None
+    def _assemble(knots: list[_Knot], reached: dict[int, float], free_first: bool,
+                  min_leg: float) -> MissionReference:
+        times = np.array([k.t for k in knots])
+        P = np.array([k.p for k in knots])
+        end_p = end_psi_d = None
+        zero_psi = np.zeros((2, 1))
+        circle = end_circle
+        if circle is None and knots[-1].waypoint and times[-1] - times[-2] >= min_leg:
+            d_last = knots[-1].p[:2] - knots[-2].p[:2]
+            if math.isnan(knots[-1].psi) and np.linalg.norm(d_last) > 1e-3:
+                # A sparse mission ends on the end loiter (counter-clockwise, tangent to the last leg's
+                # horizontal direction, at its speed): the last waypoint is that circle's entry, with
+                # the circle's jet (the loiter's turn starts at the waypoint, no join after it).
+                hd = math.atan2(d_last[1], d_last[0])
+                c_end = knots[-1].p[:2] + loiter_radius * np.array([-math.sin(hd), math.cos(hd)])
+                circle = (c_end, loiter_radius, 1, knots[-1].seq, hd - math.pi / 2, knots[-1].speed)
+            else:  # an explicit yaw: end in straight flight along the last leg, then the join
+                end_p, end_psi_d = _straight_jet(knots[-2], knots[-1], knots[-1].speed), zero_psi
+        if circle is not None:
+            center, radius, direction, seq_u, ph_in, sp_u = circle
+            pe, psie = _circle_jet(center, radius, direction, sp_u, P[-1, 2], ph_in, 0.0)
+            end_p, end_psi_d = pe[1:5], psie[1:3].reshape(2, 1)
+        start_p = start_psi_d = None
+        if start is not None:
+            start_p, start_psi_d = np.asarray(start.p)[1:5], np.asarray(start.psi)[1:3].reshape(2, 1)
+        elif times[1] - times[0] >= min_leg and knots[1].waypoint:
+            # A sparse mission without a start state starts at its first leg's speed along that leg.
+            start_p = _straight_jet(knots[0], knots[1], knots[1].speed)[:1]
+        pos_poly = solve_qp_spline(times, P, start=start_p, end=end_p,
+                                   velocities=_waypoint_velocities(knots, free_first, min_leg))
+        # Yaw knots: explicit yaws as given; NaN ones along the path's horizontal velocity, sampled at
+        # the knot and every PSI_SAMPLE_DT inside the leg into it (so the yaw follows the heading
+        # between waypoints too). Each knot is unwrapped onto the shortest turn from the previous one.
+        psi_t: list[float] = []
+        psi_v: list[float] = []
+        prev_psi: float | None = None
 
-    def heading_at(t: float, fallback: float | None) -> float:
-        v = pos_poly.derivs(t, 1)[1]
-        if math.hypot(v[0], v[1]) > 0.5:
-            return math.atan2(v[1], v[0])
-        return fallback if fallback is not None else 0.0
+        def heading_at(t: float, fallback: float | None) -> float:
+            v = pos_poly.derivs(t, 1)[1]
+            if math.hypot(v[0], v[1]) > 0.5:
+                return math.atan2(v[1], v[0])
+            return fallback if fallback is not None else 0.0
 
-    for i, k in enumerate(knots):
-        if math.isnan(k.psi) and i > 0:
-            n_in = int(math.floor((k.t - knots[i - 1].t) / PSI_SAMPLE_DT - 1e-9))
-            for m in range(1, n_in + 1):
-                t_m = knots[i - 1].t + m * (k.t - knots[i - 1].t) / (n_in + 1)
-                val = heading_at(t_m, prev_psi)
-                val = val if prev_psi is None else prev_psi + _wrap(val - prev_psi)
-                psi_t.append(t_m)
-                psi_v.append(val)
-                prev_psi = val
-        val = heading_at(k.t, prev_psi) if math.isnan(k.psi) else k.psi
-        if prev_psi is not None and not (i == 0 and start is not None):
-            val = prev_psi + _wrap(val - prev_psi)
-        psi_t.append(k.t)
-        psi_v.append(val)
-        prev_psi = val
-    psis = np.array(psi_v)
-    psi_poly = solve_qp_spline(np.array(psi_t), psis.reshape(-1, 1), degree=5, continuity=4,
-                               weights={2: TAU_C**-2, 3: 1.0},
-                               start=None if start is None else np.asarray(start.psi)[1:3].reshape(2, 1),
-                               end=end_psi_d)
-    # Reach times: acceptance radius on the leg into a waypoint.
-    for seq, (i, acc) in accept.items():
-        reached[seq] = _reach_time(pos_poly, float(times[i - 1]), float(times[i]), P[i], acc)
-    reached = dict(sorted(reached.items()))
-    last_seq = items[-1].seq
-    # The end: the LOITER_UNLIM circle, or a loiter tangent to the last leg (counter-clockwise).
-    t_end = float(times[-1])
-    if end_circle is not None:
-        center, radius, direction, seq_u, ph_in, sp_u = end_circle
-        end_loiter = LoiterReference(np.asarray(center, dtype=float), radius, sp_u, float(P[-1, 2]),
-                                     direction, t_end, t_end, ph_in, float(psis[-1]))
-    else:
-        jet_p = pos_poly.derivs(t_end, 4)
-        jet_psi = psi_poly.derivs(t_end, 2)[:, 0]
-        vh = jet_p[1, :2]
-        heading = math.atan2(vh[1], vh[0]) if np.linalg.norm(vh) > 0.5 else float(jet_psi[0])
-        center = jet_p[0, :2] + loiter_radius * np.array([-math.sin(heading), math.cos(heading)])
-        end_loiter = None
-    if end_loiter is None:
-        # Flown at the speed the mission ends with (no speed change in the join; at least a
-        # quarter of the cruise speed), else a little faster: speeding up needs thrust, slowing
-        # down in level flight needs reverse thrust.
-        v_end = max(float(np.linalg.norm(jet_p[1])), 0.25 * cruise_speed)
-        first_exc: MissionError | None = None
-        for v_loiter in (v_end, 1.1 * v_end, 1.25 * v_end):
-            try:
-                end_loiter = loiter_reference(center, loiter_radius, v_loiter, float(jet_p[0, 2]), airframe,
-                                              start=FlatOutput(jet_p, jet_psi), t0=t_end, seq=last_seq)
-                break
-            except MissionError as exc:
-                first_exc = first_exc or exc
+        for i, k in enumerate(knots):
+            if math.isnan(k.psi) and i > 0:
+                n_in = int(math.floor((k.t - knots[i - 1].t) / PSI_SAMPLE_DT - 1e-9))
+                for m in range(1, n_in + 1):
+                    t_m = knots[i - 1].t + m * (k.t - knots[i - 1].t) / (n_in + 1)
+                    val = heading_at(t_m, prev_psi)
+                    val = val if prev_psi is None else prev_psi + _wrap(val - prev_psi)
+                    psi_t.append(t_m)
+                    psi_v.append(val)
+                    prev_psi = val
+            val = heading_at(k.t, prev_psi) if math.isnan(k.psi) else k.psi
+            if prev_psi is not None and not (i == 0 and start is not None):
+                val = prev_psi + _wrap(val - prev_psi)
+            psi_t.append(k.t)
+            psi_v.append(val)
+            prev_psi = val
+        psis = np.array(psi_v)
+        psi_poly = solve_qp_spline(np.array(psi_t), psis.reshape(-1, 1), degree=5, continuity=4,
+                                   weights={2: TAU_C**-2, 3: 1.0},
+                                   start=start_psi_d, end=end_psi_d)
+        # Reach times: acceptance radius on the leg into a waypoint.
+        for seq, (i, acc) in accept.items():
+            reached[seq] = _reach_time(pos_poly, float(times[i - 1]), float(times[i]), P[i], acc)
+        reached = dict(sorted(reached.items()))
+        last_seq = items[-1].seq
+        # The end: the LOITER_UNLIM circle, or a loiter tangent to the last leg (counter-clockwise).
+        t_end = float(times[-1])
+        if circle is not None:
+            center, radius, direction, seq_u, ph_in, sp_u = circle
+            end_loiter = LoiterReference(np.asarray(center, dtype=float), radius, sp_u, float(P[-1, 2]),
+                                         direction, t_end, t_end, ph_in, float(psis[-1]))
         else:
-            assert first_exc is not None
-            raise MissionError(last_seq, f"after the mission's end: {first_exc.message}")
-    ref = MissionReference(items, pos_poly, psi_poly, reached, end_loiter, t0, [k.seq for k in knots])
-    if check:
-        _check_feasible(ref, t0, t_end, airframe, times, _leg_error(by_seq, knots))
-    return ref
+            jet_p = pos_poly.derivs(t_end, 4)
+            jet_psi = psi_poly.derivs(t_end, 2)[:, 0]
+            vh = jet_p[1, :2]
+            heading = math.atan2(vh[1], vh[0]) if np.linalg.norm(vh) > 0.5 else float(jet_psi[0])
+            center = jet_p[0, :2] + loiter_radius * np.array([-math.sin(heading), math.cos(heading)])
+            end_loiter = None
+        if end_loiter is None:
+            # Flown at the speed the mission ends with (no speed change in the join; at least a
+            # quarter of the cruise speed), else a little faster: speeding up needs thrust, slowing
+            # down in level flight needs reverse thrust.
+            v_end = max(float(np.linalg.norm(jet_p[1])), 0.25 * cruise_speed)
+            first_exc: MissionError | None = None
+            for v_loiter in (v_end, 1.1 * v_end, 1.25 * v_end):
+                try:
+                    end_loiter = loiter_reference(center, loiter_radius, v_loiter, float(jet_p[0, 2]),
+                                                  airframe,
+                                                  start=FlatOutput(jet_p, jet_psi), t0=t_end, seq=last_seq)
+                    break
+                except MissionError as exc:
+                    first_exc = first_exc or exc
+            else:
+                assert first_exc is not None
+                raise MissionError(last_seq, f"after the mission's end: {first_exc.message}")
+        ref = MissionReference(items, pos_poly, psi_poly, reached, end_loiter, t0, [k.seq for k in knots])
+        if check:
+            _check_feasible(ref, t0, t_end, airframe, times, _leg_error(by_seq, knots))
+        return ref
+    # The spline is tried as documented first; if it is not feasible, with the first waypoint after
+    # a start state left free, then with the velocity constraints at every waypoint however short
+    # its legs, then (a mission of waypoints only) with every leg flown slower (docs/missions.md,
+    # "Sparse missions"). The first feasible one is the reference; else the first error is raised.
+    firsts = [False, True] if start is not None else [False]
+    variants = [(1.0, ff, VEL_FREE_LEG) for ff in firsts] + [(1.0, ff, 0.0) for ff in firsts]
+    if end_circle is None and all(k.waypoint for k in knots[1 if start is not None else 0:]):
+        variants += [(f, ff, VEL_FREE_LEG) for f in STRETCH_FACTORS for ff in firsts]
+    orig_knots, orig_reached = knots, dict(reached)
+    failure: MissionError | None = None
+    for stretch, free_first, min_leg in variants:
+        knots = [_Knot(t0 + stretch * (k.t - t0), k.p, k.psi, k.seq, k.speed / stretch, k.waypoint,
+                       None if k.tangent is None else k.tangent / stretch) for k in orig_knots]
+        reached = {s: t0 + stretch * (t - t0) for s, t in orig_reached.items()}
+        try:
+            return _assemble(knots, reached, free_first, min_leg)
+        except MissionError as exc:
+            failure = failure or exc
+    assert failure is not None
+    raise failure

@@ -53,6 +53,7 @@ import numpy as np
 from controller.base import Reference
 from controller.flat import SingularFlatMapError, attitude_jet
 from sitl.airframe import Airframe
+from sitl.dynamics import body_rate_jet
 
 DEFAULT_T_P = 1.0  # s, position loop time constant (section IV-A(b))
 DEFAULT_T_Q = 0.1  # s, attitude loop time constant
@@ -179,15 +180,7 @@ class CSFL:
         m12, m21 = r1 * c2 + r4 * c5 + r7 * c8, r2 * c1 + r5 * c4 + r8 * c7
         eqx, eqy, eqz = 0.5 * (m21 - m12), 0.5 * (m02 - m20), 0.5 * (m10 - m01)
         # Reference body rate, eq (1), and its derivative along sigma_d.
-        cp, sp, ct, st = cos(phid), sin(phid), cos(thd), sin(thd)
-        wxd = -st * cp * dpsi + ct * dphi
-        wyd = sp * dpsi + dth
-        wzd = ct * cp * dpsi + st * dphi
-        dwxd = (-st * cp * ddpsi + (-ct * cp * dth + st * sp * dphi) * dpsi
-                + ct * ddphi - st * dth * dphi)
-        dwyd = sp * ddpsi + cp * dphi * dpsi + ddth
-        dwzd = (ct * cp * ddpsi + (-st * cp * dth - ct * sp * dphi) * dpsi
-                + st * ddphi + ct * dth * dphi)
+        wxd, wyd, wzd, dwxd, dwyd, dwzd = body_rate_jet(phid, thd, dpsi, dphi, dth, ddpsi, ddphi, ddth)
         kq0, kq1 = self.kq0, self.kq1
         dwx = dwxd - kq1 * (wx - wxd) + kq0 * eqx
         dwy = dwyd - kq1 * (wy - wyd) + kq0 * eqy

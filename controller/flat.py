@@ -14,6 +14,7 @@ import numpy as np
 
 from controller import _flat_codegen as gen
 from sitl.airframe import Airframe
+from sitl.dynamics import body_rate_jet
 
 # Below these magnitudes a map is treated as undefined (units: N for forces, m^2/s^2 for v_x |v|).
 FORCE_EPS = 1e-9
@@ -118,14 +119,7 @@ def flat_input(s: FlatOutput, af: Airframe) -> np.ndarray:
     psi = float(s.psi[0])
     cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
     # Body rate, eq (1), and its time derivative.
-    wx = -sth * cph * dpsi + cth * dphi
-    wy = sph * dpsi + dtheta
-    wz = cth * cph * dpsi + sth * dphi
-    dwx = (-sth * cph * ddpsi + (-cth * cph * dtheta + sth * sph * dphi) * dpsi
-           + cth * ddphi - sth * dtheta * dphi)
-    dwy = sph * ddpsi + cph * dphi * dpsi + ddtheta
-    dwz = (cth * cph * ddpsi + (-sth * cph * dtheta - cth * sph * dphi) * dpsi
-           + sth * ddphi + cth * dtheta * dphi)
+    wx, wy, wz, dwx, dwy, dwz = body_rate_jet(phi, theta, dpsi, dphi, dtheta, ddpsi, ddphi, ddtheta)
     # Torque from eq (2).
     Ixx, Iyy, Izz = af.Ixx, af.Iyy, af.Izz
     tx = Ixx * dwx + (Izz - Iyy) * wy * wz

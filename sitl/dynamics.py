@@ -62,6 +62,24 @@ def euler_accels(
     return ddpsi, ddphi, ddtheta
 
 
+def body_rate_jet(
+    phi: float, theta: float, dpsi: float, dphi: float, dtheta: float,
+    ddpsi: float, ddphi: float, ddtheta: float,
+) -> tuple[float, float, float, float, float, float]:
+    """(wx, wy, wz, dwx, dwy, dwz): the body rate of eq (1) and its time derivative, from the
+    angle rates and accelerations (plain floats, for the controllers' hot path)."""
+    cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)
+    wx = -sth * cph * dpsi + cth * dphi
+    wy = sph * dpsi + dtheta
+    wz = cth * cph * dpsi + sth * dphi
+    dwx = (-sth * cph * ddpsi + (-cth * cph * dtheta + sth * sph * dphi) * dpsi
+           + cth * ddphi - sth * dtheta * dphi)
+    dwy = sph * ddpsi + cph * dphi * dpsi + ddtheta
+    dwz = (cth * cph * ddpsi + (-sth * cph * dtheta - cth * sph * dphi) * dpsi
+           + sth * ddphi + cth * dtheta * dphi)
+    return wx, wy, wz, dwx, dwy, dwz
+
+
 def body_rate(phi: float, theta: float, dpsi: float, dphi: float, dtheta: float) -> np.ndarray:
     """omega''' from the angle rates, eq (1)."""
     cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)

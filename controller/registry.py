@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
+import numpy as np
+
 from controller.base import Controller, HoldCompensation, OpenLoop, Reference
 from sitl.airframe import Airframe
 
@@ -115,3 +117,48 @@ def controller_gains(name: str, control_rate: float,
         g = DFLGains.paper(control_rate, q_xy=p["q_xy"], q_z=p["q_z"], r=p["r"], t_psi=p["t_psi"])
         out["K"] = g.as_dict()
     return out
+
+
+# A DFL inverse is treated as singular where the normalised determinant of its linear block
+# (columns scaled to unit norm) falls below this, or where it changes sign between samples.
+SINGULAR_DET = 1e-3
+
+
+def singular_point(name: str, reference: Reference, airframe: Airframe, t_start: float,
+                   t_end: float, step: float = 0.05) -> tuple[float, str] | None:
+    """The first time in [t_start, t_end] where ``name``'s inverse is singular on ``reference``.
+
+    Evaluates the controller's inverse (eqs 11, 12: the 4 x 4 block of the affine equations in
+    its unknowns, on the reference's own flat state) every ``step`` s. Returns (t, reason), or
+    None when the inverse is regular throughout (always None for open-loop and csfl).
+    """
+    if name not in CLOSED_LOOP or name == "csfl":
+        return None
+    from controller.dfl import DFL
+    from controller.flat import SingularFlatMapError, flat_state
+
+    law = DFL(reference, airframe, 100.0, name.split("-")[0], "nim")
+    cols = law.inv.unknown_idx
+    prev = None
+    n = max(1, int(math.ceil((t_end - t_start) / step)))
+    for k in range(n + 1):
+        t = min(t_end, t_start + k * step)
+        s = reference.sigma(t)
+        try:
+            xi = flat_state(s, airframe)
+        except SingularFlatMapError as exc:
+            return t, str(exc)
+        w = law._measured(xi)
+        w[9:12], w[12:15] = s.p[2], s.p[3]
+        _, J = law._equations(w)
+        block = J[:, cols]
+        norms = np.linalg.norm(block, axis=0)
+        det = float(np.linalg.det(block / np.where(norms > 0, norms, 1.0)))
+        if name.startswith("theta"):  # det = (det J_h)^2 >= 0: watch J_h's sign instead
+            jh = J[np.ix_([0, 1], [9, 10])]
+            det = float(np.linalg.det(jh / np.linalg.norm(jh, axis=0)))
+        if abs(det) < SINGULAR_DET or (prev is not None and det * prev < 0):
+            return t, SINGULAR_REASON["theta" if name.startswith("theta") else "psi"].replace(
+                "throughout: ", "")
+        prev = det
+    return None

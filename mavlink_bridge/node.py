@@ -29,7 +29,13 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from controller.flat import SingularFlatMapError, flat_input, flat_state
-from controller.registry import CONTROLLER_NAMES, TUNABLES, allocation_error, make_controller
+from controller.registry import (
+    CONTROLLER_NAMES,
+    TUNABLES,
+    allocation_error,
+    make_controller,
+    singular_point,
+)
 from mavlink_bridge.command import CommandService
 from mavlink_bridge.flight import (
     LOITER,
@@ -276,10 +282,22 @@ class Autopilot:
             t0 = f.t + self.dt
             ref = mission_from(items, self._first_flown(items, 0), self.home, self.controller_airframe,
                                f.reference.sigma(t0), t0)
+            self._check_inverse(ref, t0)
             self._inflight = (items, ref, t0)
             return
         if self.path_name() is None and build_reference is not None:
-            build_reference(items, self.home, self.controller_airframe, home_item=self.home_item(items))
+            ref = build_reference(items, self.home, self.controller_airframe,
+                                  home_item=self.home_item(items))
+            self._check_inverse(ref, ref.t0)
+
+    def _check_inverse(self, ref, t0: float) -> None:
+        """MissionError when the selected controller's inverse is singular along the mission."""
+        hit = singular_point(self.controller_name, ref, self.controller_airframe, t0, ref.t_end)
+        if hit is not None:
+            t, why = hit
+            seq = ref.item_at(t) if hasattr(ref, "item_at") else None
+            raise MissionError(seq, f"{self.controller_name} cannot fly it: {why} at "
+                               f"t = {t - t0:.2f} s; choose csfl or the other DFL")
 
     def _first_flown(self, items: tuple[MissionItem, ...] | list[MissionItem], index: int) -> int:
         return max(index, 1) if self.home_item(items) else index

@@ -133,3 +133,46 @@ def test_cli_refuses_singular_pairs_and_force_flies():
     r = subprocess.run(base + ["--force", "--json"], capture_output=True, text=True)
     out = json.loads(r.stdout)
     assert r.returncode == 1 and out["status"] == "diverged" and "singular" in out["diverged"]
+
+
+def test_table_iii_is_what_the_maps_say():
+    """``singular_point`` finds each DFL's singular set along each path: exactly table III."""
+    from controller.registry import CLOSED_LOOP, singular_point
+
+    for path, allocated in ALLOCATION.items():
+        for name in CLOSED_LOOP:
+            hit = singular_point(name, get_path(path), AF, 0.0, 10.0)
+            assert (hit is None) == (name in allocated), (path, name, hit)
+    t, why = singular_point("theta-dfl-rim", get_path("acrobatic-turn"), AF, 0.0, 10.0)
+    assert abs(t - 5.52) < 0.06 and "theta crosses 0" in why  # the first theta = 0 crossing
+
+
+def test_mission_upload_refused_where_the_inverse_is_singular():
+    """Over MAVLink: the landing mission uploaded to a psi-dfl-rim autopilot is refused with the
+    reason; the same mission is accepted by a theta-dfl-rim one."""
+    from pathlib import Path
+
+    from pymavlink.dialects.v20 import common as ml
+
+    from mavlink_bridge.gcs import GroundStation
+    from mavlink_bridge.testing import Rig
+    from missions.plan_io import read_mission
+
+    mission = read_mission(Path(__file__).resolve().parents[1] / "missions" / "files" / "landing.plan")
+    home = f"{mission.home.lat},{mission.home.lon},{mission.home.alt}"
+    for name, accepted in (("psi-dfl-rim", False), ("theta-dfl-rim", True)):
+        rig = Rig(("--controller", name, "--home", home), plant=False)
+        g = GroundStation(rig.gcs_url)
+        try:
+            g.wait_heartbeat(15.0)
+            code = g.upload(mission.items)
+            if accepted:
+                assert code == ml.MAV_MISSION_ACCEPTED
+            else:
+                assert code != ml.MAV_MISSION_ACCEPTED
+                # STATUSTEXT carries 50 characters: the item and the controller that refuses it.
+                assert any(t.startswith("Mission rejected: mission item") and "psi-dfl-rim" in t
+                           for t in g.statustexts), g.statustexts
+        finally:
+            g.close()
+            rig.stop()

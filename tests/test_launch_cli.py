@@ -140,7 +140,10 @@ def test_launch_flies_a_mission_file_and_logs_mcap_and_tlog(tmp_path, name):
     assert s["controller"]["mission"]["items"] == 21  # the .waypoints home row is not an item
     assert s["mse"]["p"] < 1e-8  # open loop, no noise: the file's reference, from its start state
     log = read_log(s["log"])
-    assert s["log"] == str(tmp_path / "flight.mcap") and len(log["/state"]) == 251
+    # 250 flown steps plus the final state; one more when the first armed answer lands after the
+    # wall-clock-paced launcher sent its next state (docs/conventions.md, "Reference clock"): the
+    # controller then also logs the launcher state it released on, at t = 0.
+    assert s["log"] == str(tmp_path / "flight.mcap") and len(log["/state"]) in (251, 252)
     assert {"/reference", "/input", "/tracking_error", "/events", "/vehicle/pose", "/paths"} <= set(log)
     assert max(m["position"] for m in log["/tracking_error"]) < 0.05  # HIL quantisation only
     assert any("Released from the launcher" in m["message"] for m in log["/events"])

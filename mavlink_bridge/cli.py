@@ -221,7 +221,8 @@ def _spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
                             stderr=err, stdin=subprocess.DEVNULL, env=env, preexec_fn=_pdeathsig)
 
 
-def _stop_all(procs: list[subprocess.Popen], timeout: float = 5.0) -> None:
+def stop_processes(procs: list[subprocess.Popen], timeout: float = 5.0) -> None:
+    """SIGTERM each running process, wait up to ``timeout`` s in all, then kill what is left."""
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
@@ -392,7 +393,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the cleanup short
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        _stop_all(list(procs.values()))
+        stop_processes(list(procs.values()))
         if gcs is not None:
             gcs.close()
         signal.signal(signal.SIGINT, signal.default_int_handler)

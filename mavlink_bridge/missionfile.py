@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from missions.items import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MissionError, MissionItem
-from missions.plan_io import WPL_HEADER, Mission, MissionFileError, read_mission
+from missions.plan_io import WPL_HEADER, Mission, MissionFileError, read_mission, read_mission_text
 from sitl.geodesy import Home, ned_to_geodetic
 
 
@@ -68,12 +68,7 @@ def _read_legacy_wpl(p: Path, home: Home) -> Mission:
 def read_mission_file(path: Path, home: Home | None = None) -> Mission:
     """The mission of a ``.plan`` / ``.waypoints`` file; ``MissionFileError`` naming the line."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise MissionFileError(f"{p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MissionFileError(f"{p}: cannot be read: {exc}") from None
+    text = read_mission_text(p)
     frame = _first_row_frame(text)
     if frame is not None and frame not in (0, 5):
         from missions.plan_io import _check_wpl_lines

@@ -8,12 +8,10 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -75,17 +73,9 @@ class Rig:
             stderr=(self.dir / "plant.err").open("w"), env=self.env)
 
     def stop(self, timeout: float = 10.0) -> None:
-        procs = [p for p in (self.plant, self.controller) if p is not None]
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout
-        for p in procs:
-            try:
-                p.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        from mavlink_bridge.cli import stop_processes
+
+        stop_processes([p for p in (self.plant, self.controller) if p is not None], timeout)
 
     def log(self) -> dict:
         data = np.load(self.plant_log)

@@ -261,17 +261,22 @@ def _check_wpl_lines(p: Path, text: str) -> None:
         raise MissionFileError(f"{p}: no rows: row 0 (the home position) is required")
 
 
+def read_mission_text(p: Path) -> str:
+    """The text of a mission file; ``MissionFileError`` naming the file when it cannot be read."""
+    try:
+        return p.read_text()
+    except FileNotFoundError:
+        raise MissionFileError(f"{p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MissionFileError(f"{p}: cannot be read: {exc}") from None
+
+
 def read_waypoints(path: str | Path) -> Mission:
     """Read a ``QGC WPL 110`` file: row 0 becomes ``Mission.home``, the rest the items (seq - 1)."""
     from pymavlink import mavwp
 
     p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise MissionFileError(f"{p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MissionFileError(f"{p}: cannot be read: {exc}") from None
+    text = read_mission_text(p)
     _check_wpl_lines(p, text)
     loader = mavwp.MAVWPLoader()
     try:

@@ -24,7 +24,11 @@ its time derivative, which are affine in p'' given the state: Psi: zeta' = p'' f
 proxy lambda = z'''; Theta: zeta' = (x'', y'') from (A, B), proxy lambda = (x''', y''').
 k'' is the residual of the remaining equations (D for Psi; C, D for Theta) and lambda follows
 lambda' = -(d_lambda k'')^-1 (alpha k'' + d_xi k'' xi' + d_gamma k'' gamma'), integrated over the
-hold interval so that the Newton part decays exactly as exp(-alpha dt) per step.
+hold interval so that the Newton part decays exactly as exp(-alpha dt) per step; a proxy that
+eq (21) loses (|k''| > RIM_RESEED) is re-seeded from a numerical solve.
+
+Near the singular set of its inverse (conditioning below HANDOVER's OFF) a DFL hands the solve
+over to the other inverse and takes it back once clear (docs/controllers.md, "Hand-over").
 """
 
 from __future__ import annotations
@@ -42,9 +46,17 @@ from sitl.airframe import Airframe
 from sitl.dynamics import euler_accels, euler_rates, xi_dot
 
 NIM_XTOL = 1e-12  # relative step tolerance of scipy's hybrd on the 4 unknowns
-RIM_LOST = 1e3  # |k''| beyond which the RIM has lost the inverse (it is O(1e-4) in tracking)
 RIM_DAMPING = 0.1  # units of d k''/d lambda; see _advance_lambda
 RIM_ALPHA = 100.0  # 1/s, convergence rate of k'' (eq 20): time constant 10 ms = 2.5 control periods
+RIM_RESEED = 20.0  # |k''| beyond which the proxy is re-seeded by a numerical solve (docs/controllers.md)
+
+# Hand-over between the inverses near a singular set (docs/controllers.md, "Hand-over"): when the
+# conditioning of the active inverse falls below its OFF and the other's is above that one's ON,
+# the other takes over; the primary inverse takes back over once its own is above its ON again.
+# Theta: |det| of J_h = d(A, B)/d(x'', y'') normalised (det J_Theta = (det J_h)^2, section III-F):
+# nominally >= 0.54 on the ascending turn, 1 on landing and take-off. Psi: |det| of its normalised
+# 4 x 4 block: nominally >= 0.046 on the turns, 0 on landing and take-off.
+HANDOVER = {"theta": (0.25, 0.45), "psi": (0.02, 0.03)}  # (OFF, ON)
 
 # Indices into w = (vx, vy, vz, psi, phi, theta, dpsi, dphi, dtheta, ax, ay, az, jx, jy, jz),
 # the arguments of the generated inverse_equations (residual rows A, B, C, D).
@@ -95,6 +107,7 @@ class _Inverse:
         self.unknown_idx = self.expl_idx + self.lam_idx  # the non-trivial part of zeta
         known = set(self.unknown_idx)
         self.rest_idx = [i for i in range(15) if i not in known]  # state-driven and gamma entries
+        self.off, self.on = HANDOVER[name]
         # Index blocks of the 4 x 15 Jacobian, built once (np.ix_ is slow on the hot path).
         self.ix_expl = np.ix_(self.expl_rows, self.expl_idx)
         self.ix_expl_lam = np.ix_(self.expl_rows, self.lam_idx)
@@ -102,6 +115,16 @@ class _Inverse:
         self.ix_k_expl = np.ix_(self.k_rows, self.expl_idx)
         self.ix_k_lam = np.ix_(self.k_rows, self.lam_idx)
         self.ix_k_rest = np.ix_(self.k_rows, self.rest_idx)
+
+    def conditioning(self, J: np.ndarray) -> float:
+        """|normalised determinant| of this inverse's block of the Jacobian J of the affine
+        equations (columns scaled to unit norm; 0 on the singular set). The block depends on the
+        measured state only, not on the jet (docs/controllers.md)."""
+        B = J[:2, 9:11] if self.name == "theta" else J[:, self.unknown_idx]
+        norms = np.sqrt((B * B).sum(axis=0))
+        if not np.all(norms > 0):
+            return 0.0
+        return abs(float(np.linalg.det(B / norms)))
 
     def gamma_rate(self, gamma: np.ndarray, nu: np.ndarray) -> np.ndarray:
         if self.name == "psi":
@@ -127,12 +150,19 @@ class DFL:
         method: str,
         alpha: float = RIM_ALPHA,
         gains: DFLGains | None = None,
+        handover: bool = True,
     ) -> None:
         if method not in ("nim", "rim"):
             raise ValueError(f"unknown inverse method {method!r}; choose nim or rim")
         if not alpha > 0:
             raise ValueError(f"RIM rate alpha must be positive, got {alpha}")
-        self.inv = _Inverse(inverse)
+        self.inv = _Inverse(inverse)  # the active inverse
+        self.primary = self.inv
+        # The other inverse, to hand over to near the primary's singular set (None: never).
+        self.secondary = _Inverse("theta" if inverse == "psi" else "psi") if handover else None
+        self.handovers = 0  # hand-overs between the inverses so far
+        self.reseeds = 0  # RIM proxy re-seeds from a numerical solve so far
+        self._reseed = False  # re-seed the RIM proxy at the next step
         self.method = method
         self.name = f"{inverse}-dfl-{method}"
         self.reference = reference
@@ -236,11 +266,6 @@ class DFL:
         # then the total d/dt of k'' with lambda held: d_xi k'' xi' + d_gamma k'' gamma'.
         dzeta = -(Fa_inv @ (J[inv.ix_expl_rest] @ wrest))
         k2_dot = J[inv.ix_k_rest] @ wrest + J[inv.ix_k_expl] @ dzeta
-        if not np.all(np.abs(k2) < RIM_LOST):
-            raise SingularFlatMapError(
-                f"{self.name}: the real-time inverse lost track (|k''| = {np.abs(k2).max():.3g}, "
-                f"lambda = {self.lam}): the state left the region where the inverse converges"
-            )
         step = self.newton_factor * k2 + self.dt * k2_dot
         # Damped (Levenberg-Marquardt) inverse of d k''/d lambda: the plain Newton step of eq (21)
         # where it is well conditioned, bounded where d k''/d lambda passes through zero (off the
@@ -253,14 +278,57 @@ class DFL:
             **{f"k2_{i}": float(v) for i, v in enumerate(k2)},
         }
 
+    def _solve_rim_seeded(self, w: np.ndarray) -> tuple[np.ndarray, ...]:
+        """RIM's solve; the proxy is first re-seeded by a numerical solve after a hand-over, or
+        when its residual |k''| exceeds ``RIM_RESEED`` (far from the reference, where eq (21)'s
+        Newton step leaves the region where eq (27) holds)."""
+        if not self._reseed:
+            out = self._solve_rim(w)
+            if np.all(np.abs(out[0]) < RIM_RESEED):
+                return out
+        idx = self.inv.unknown_idx
+        G, J = self._equations(w)
+        # The equations are affine in the unknowns: one Newton step from anywhere is the exact
+        # solution; the numerical inverse (NIM) then solves the flat map from there.
+        try:
+            self._guess = w[idx] - np.linalg.solve(J[:, idx], G)
+        except np.linalg.LinAlgError as exc:
+            raise SingularFlatMapError(f"{self.name}: the inverse is singular here") from exc
+        self._solve_nim(w)
+        self.lam = w[self.inv.lam_idx].copy()
+        self.reseeds += 1
+        self._reseed = False
+        return self._solve_rim(w)
+
+    def _select_inverse(self, J: np.ndarray) -> _Inverse | None:
+        """The inverse to hand over to after this step, or None to keep the active one."""
+        if self.inv is not self.primary:
+            return self.primary if self.primary.conditioning(J) > self.primary.on else None
+        other = self.secondary
+        if self.inv.conditioning(J) < self.inv.off and other.conditioning(J) > other.on:
+            return other
+        return None
+
+    def _hand_over(self, new: _Inverse, w: np.ndarray) -> None:
+        """Make ``new`` the active inverse from the full jet w of this step: its independent
+        variables gamma (and RIM's proxy) start from w, so the virtual input is continuous."""
+        self.inv = new
+        self.gamma = w[new.gamma_idx].copy()
+        self.lam = w[new.lam_idx].copy()
+        self._guess = w[new.unknown_idx].copy()
+        self._reseed = self.method == "rim"
+        self.handovers += 1
+
     # -- the control law -------------------------------------------------------------------
     def step(self, t: float, xi: np.ndarray) -> np.ndarray:
         w = self._measured(xi)
         w[self.inv.gamma_idx] = self.gamma
         if self.method == "nim":
             self._solve_nim(w)
+            J = self._equations(w)[1] if self.secondary is not None else None
         else:
-            k2, dk_dlam, J, Fa_inv = self._solve_rim(w)
+            k2, dk_dlam, J, Fa_inv = self._solve_rim_seeded(w)
+        new_inv = self._select_inverse(J) if self.secondary is not None else None
         ref = self.reference.sigma(t)
         chi = np.vstack([xi[0:3], w[0:3], w[_A], w[_J]])  # (4, 3): p, p', p'', p'''
         err = chi - ref.p[0:4]
@@ -273,7 +341,12 @@ class DFL:
             raise SingularFlatMapError(f"{self.name}: the flat input is not finite at t = {t:.3f} s")
         # The actuators saturate: command (and, for RIM, predict with) what can be applied.
         u = np.minimum(np.maximum(u, self._u_min), self._u_max)
-        if self.method == "rim":
+        if new_inv is not None:
+            self._hand_over(new_inv, w)
+        elif self.method == "rim":
             self._advance_lambda(xi, u, w, nu, k2, dk_dlam, J, Fa_inv)
         self.gamma = self.inv.advance_gamma(self.gamma, nu, self.dt)
+        self.internals["inverse"] = 0.0 if self.inv.name == "psi" else 1.0
+        self.internals["handovers"] = float(self.handovers)
+        self.internals["reseeds"] = float(self.reseeds)
         return u

@@ -55,15 +55,19 @@ def make_controller(
     control_rate: float,
     hold_compensation: bool = True,
     params: Mapping[str, float] | None = None,
+    handover: bool = True,
 ) -> Controller:
     """Build the named controller for ``reference`` with the controller-side ``airframe``.
 
     ``params`` overrides entries of ``TUNABLES[name]`` (an unknown or non-positive one is a
     ValueError naming the valid ones). With ``hold_compensation`` (the default) the
     feed-forward's drift over each hold interval is compensated
-    (``controller.base.HoldCompensation``).
+    (``controller.base.HoldCompensation``). With ``handover`` (the default) a DFL hands over
+    between its Psi- and Theta-inverse near the singular set of the one it flies
+    (``controller.dfl.HANDOVER``, docs/controllers.md); without, it flies its own inverse only,
+    as the paper's.
     """
-    law = build_law(name, reference, airframe, control_rate, params)
+    law = build_law(name, reference, airframe, control_rate, params, handover)
     if not hold_compensation:
         return law
     return HoldCompensation(law, reference, airframe, control_rate)
@@ -85,7 +89,7 @@ def _resolve(name: str, params: Mapping[str, float] | None) -> dict[str, float]:
 
 
 def build_law(name: str, reference: Reference, airframe: Airframe, control_rate: float,
-              params: Mapping[str, float] | None = None) -> Controller:
+              params: Mapping[str, float] | None = None, handover: bool = True) -> Controller:
     """The named control law itself, evaluated at the sampling instants."""
     p = _resolve(name, params)
     if name == "open-loop":
@@ -100,7 +104,7 @@ def build_law(name: str, reference: Reference, airframe: Airframe, control_rate:
     inverse, _, method = name.split("-")
     gains = DFLGains.paper(control_rate, q_xy=p["q_xy"], q_z=p["q_z"], r=p["r"], t_psi=p["t_psi"])
     return DFL(reference, airframe, control_rate, inverse, method,
-               alpha=p.get("alpha", 100.0), gains=gains)
+               alpha=p.get("alpha", 100.0), gains=gains, handover=handover)
 
 
 def controller_gains(name: str, control_rate: float,

@@ -15,6 +15,7 @@ remaining items, a new upload = the new mission, each from the current reference
 
 from __future__ import annotations
 
+import importlib
 import inspect
 import json
 import math
@@ -75,6 +76,9 @@ STREAM_PARAMS = (  # name, default Hz
     ("SR_HOME_HZ", 0.5), ("SR_EXT_HZ", 1.0), ("SR_TGT_HZ", 10.0), ("SR_MIS_HZ", 1.0),
 )
 
+# Loaded at start: controller.dfl imports python-control, which takes ~2 s: too long to happen
+# inside a ground station's mission upload (the first DFL singularity check).
+importlib.import_module("controller.dfl")
 _MAKE_CONTROLLER_ARGS = frozenset(inspect.signature(make_controller).parameters)
 
 try:  # the mission -> reference builder (missions/reference.py)
@@ -191,7 +195,10 @@ class Autopilot:
             Param("FLT_DURATION", float(self.cfg.duration or 0.0), 0, 3600, False,
                   "flight length, s (0: the reference's own)"),
         ] + ([Param("CTRL_HOLDCOMP", 1.0, 0, 1, True, "feed-forward hold compensation (1 on, 0 off)")]
-             if "hold_compensation" in _MAKE_CONTROLLER_ARGS else []) + self._gain_params() + [
+             if "hold_compensation" in _MAKE_CONTROLLER_ARGS else []) + (
+            [Param("DFL_HANDOVER", 1.0, 0, 1, True,
+                   "DFL hand-over between the Psi- and Theta-inverse near a singular set (1 on, 0 off)")]
+            if "handover" in _MAKE_CONTROLLER_ARGS else []) + self._gain_params() + [
             Param(n, v, 0, 50, False, "stream rate, Hz (0 off)") for n, v in STREAM_PARAMS]
 
     def _gain_params(self) -> list[Param]:
@@ -222,6 +229,8 @@ class Autopilot:
         opts: dict = {}
         if "hold_compensation" in _MAKE_CONTROLLER_ARGS:
             opts["hold_compensation"] = bool(self.params.get("CTRL_HOLDCOMP"))
+        if "handover" in _MAKE_CONTROLLER_ARGS:
+            opts["handover"] = bool(self.params.get("DFL_HANDOVER"))
         if "params" in _MAKE_CONTROLLER_ARGS:
             keys = TUNABLES.get(name or self.controller_name, {})
             opts["params"] = {key: float(self.params.get(pname)) for pname, key in GAIN_PARAMS

@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="fly a controller on a path where table III says its inverse is singular")
     sim.add_argument("--no-hold-compensation", action="store_true",
                      help="apply the law's output as is (no feed-forward hold correction)")
+    sim.add_argument("--no-handover", action="store_true",
+                     help="a DFL flies its own inverse only, with no hand-over near its singular set")
     sim.add_argument("--csv", type=Path, default=None, help="write one row per control step")
     sim.add_argument("--log", type=Path, default=None, metavar="FILE.mcap",
                      help="write an MCAP flight log for Foxglove and tailsitter plot (docs/logs.md)")
@@ -81,7 +83,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if refusal and not args.force:
         raise UsageError(refusal)
     ctrl = make_controller(args.controller, path, ctrl_af, args.rate,
-                           hold_compensation=not args.no_hold_compensation)
+                           hold_compensation=not args.no_hold_compensation,
+                           handover=not args.no_handover)
     if args.csv is not None and not args.csv.parent.exists():
         raise UsageError(f"--csv: folder {args.csv.parent} does not exist")
     recorder = None

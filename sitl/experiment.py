@@ -89,6 +89,7 @@ class RunSpec:
     controller_airframe: Airframe
     save_every: int = DEFAULT_SAVE_EVERY
     hold_compensation: bool = True
+    handover: bool = True
 
 
 @dataclass
@@ -131,7 +132,7 @@ def run_one(spec: RunSpec) -> RunOutcome:
 def _run_one(spec: RunSpec) -> RunOutcome:
     ref = get_path(spec.path)
     ctrl = make_controller(spec.controller, ref, spec.controller_airframe, spec.control_rate,
-                           hold_compensation=spec.hold_compensation)
+                           hold_compensation=spec.hold_compensation, handover=spec.handover)
     res = simulate(ref, _Guarded(ctrl), spec.plant_airframe, spec.duration, spec.seed, spec.control_rate,
                    spec.physics_rate, spec.controller_airframe)
     if res.steps:
@@ -159,6 +160,7 @@ def _run_one(spec: RunSpec) -> RunOutcome:
         "control_rate": spec.control_rate,
         "physics_rate": spec.physics_rate,
         "hold_compensation": spec.hold_compensation,
+        "handover": spec.handover,
         "saturated_steps": dict(zip(("T1", "T2", "d1", "d2"), res.saturated.tolist())),
         "controller_internals": dict(getattr(ctrl, "internals", {})),  # e.g. CSFL's limit counters
         "wall_s": res.wall_s,
@@ -186,6 +188,7 @@ class Campaign:
     physics_rate: float = DEFAULT_PHYSICS_RATE
     save_every: int = DEFAULT_SAVE_EVERY
     hold_compensation: bool = True  # the registry's feed-forward hold correction
+    handover: bool = True  # the DFLs' hand-over between inverses near a singular set
     pairs: list[tuple[str, str]] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
@@ -208,7 +211,8 @@ class Campaign:
             for i in range(self.runs):
                 out.append(RunSpec(path, ctrl, i, run_seed(self.seed, path, i), duration,
                                    self.control_rate, self.physics_rate, self.plant_airframe,
-                                   self.controller_airframe, self.save_every, self.hold_compensation))
+                                   self.controller_airframe, self.save_every, self.hold_compensation,
+                                   self.handover))
         return out
 
     def check_controllers(self) -> None:
@@ -601,6 +605,7 @@ def run_campaign(
         "physics_rate": campaign.physics_rate,
         "save_every": campaign.save_every,
         "hold_compensation": campaign.hold_compensation,
+        "handover": campaign.handover,
         "plant_airframe": asdict(campaign.plant_airframe),
         "controller_airframe": asdict(campaign.controller_airframe),
         "executor": f"dask {scheduler}" if scheduler else f"local, {jobs} process(es)",

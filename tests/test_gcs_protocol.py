@@ -161,6 +161,10 @@ def test_parameters(gcs):
         assert gcs.set_param("CTRL_HOLDCOMP", 0.0) == 0.0
         assert gcs.set_param("CTRL_HOLDCOMP", 0.5) == 0.0  # not a whole number: refused
         assert gcs.set_param("CTRL_HOLDCOMP", 1.0) == 1.0
+    assert params["DFL_HANDOVER"] == 1.0  # the DFLs' hand-over is on by default
+    assert gcs.set_param("DFL_HANDOVER", 0.0) == 0.0
+    assert gcs.set_param("DFL_HANDOVER", 2.0) == 0.0  # outside [0, 1]: refused
+    assert gcs.set_param("DFL_HANDOVER", 1.0) == 1.0
     assert gcs.set_param("CTRL_TYPE", 99.0) == params["CTRL_TYPE"]  # out of range: refused
     assert gcs.set_param("CTRL_RATE", 100.0) == 250.0
     assert gcs.recv("STATUSTEXT", 1.0) is not None or gcs.statustexts

@@ -47,6 +47,7 @@ from controller.base import Controller
 from controller.registry import ALLOCATION, CLOSED_LOOP, controller_gains, make_controller
 from missions.paths import PATH_NAMES, get_path
 from sitl.airframe import Airframe
+from sitl.claims import evaluate, write_claims
 from sitl.dynamics import NonFiniteError
 from sitl.plant import DEFAULT_PHYSICS_RATE
 from sitl.simulate import DEFAULT_CONTROL_RATE, simulate
@@ -586,6 +587,7 @@ def run_campaign(
     summaries.sort(key=lambda s: (PATH_NAMES.index(s["path"]), CLOSED_LOOP.index(s["controller"]), s["run"]))
     rows = summarise(summaries, campaign.pairs)
     write_summary(out, rows)
+    write_claims(out, evaluate(summaries, campaign.pairs))
     figs: list[Path] = []
     if figures:
         figs.append(plot_paths(out, campaign.pairs, summaries))

@@ -89,6 +89,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     print(f"{len(res.summaries)} flights in {res.wall_s:.1f} s -> {res.out}")
     print((res.out / "summary.md").read_text(), end="")
+    print((res.out / "claims.md").read_text(), end="")
     diverged = sum(r["diverged"] for r in res.rows)
     if diverged:
         print(f"tailsitter experiment: {diverged} flight(s) diverged (see the per-run JSON)", file=sys.stderr)

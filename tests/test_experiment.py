@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import struct
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from controller.registry import ALLOCATION, make_controller
 from missions.paths import get_path
 from sitl.airframe import load_airframe
 from sitl.cli import main
-from sitl.experiment import Campaign, CampaignError, allocated_pairs, run_campaign, run_seed
+from sitl.experiment import Campaign, CampaignError, allocated_pairs, run_campaign, run_one, run_seed
 from sitl.simulate import simulate
 
 AF = load_airframe()
@@ -79,7 +80,7 @@ def test_tiny_campaign_files_physics_and_rerun(tmp_path: Path, capsys: pytest.Ca
     out = tmp_path / "a"
     assert main(["experiment", *TINY, "--jobs", "2", "--out", str(out)]) == 0
     assert "csfl" in capsys.readouterr().out
-    for name in ("summary.csv", "summary.md", "campaign.json"):
+    for name in ("summary.csv", "summary.md", "campaign.json", "claims.md", "claims.json"):
         assert (out / name).is_file()
     for fig in ("fig2_paths.png", "fig3_mse.png", "fig4_takeoff.png"):
         w, h = png_size(out / fig)
@@ -235,3 +236,18 @@ def test_hold_compensation_switch_reaches_the_runs(tmp_path: Path) -> None:
                           out[hc]["seed"])
         assert direct.mse() == out[hc]["mse"]
     assert out[True]["mse"] != out[False]["mse"]
+
+
+def test_handover_switch_reaches_the_runs(tmp_path: Path) -> None:
+    """Seed 1518075558's bias makes Theta-DFL cross theta = 0 on the ascending turn at 1.0 s."""
+    ref = get_path("ascending-turn")
+    for ho in (True, False):
+        c = Campaign(AF, AF, ["ascending-turn"], ["theta-dfl-nim"], runs=1, seed=0, duration=1.5,
+                     handover=ho)
+        s = run_one(replace(c.specs()[0], seed=1518075558)).summary
+        assert s["handover"] is ho
+        assert (s["status"] == "ok") is ho
+        if ho:
+            assert s["controller_internals"]["handovers"] >= 1.0  # onto the Psi-inverse near 0.7 s
+            direct = simulate(ref, make_controller("theta-dfl-nim", ref, AF, 250.0), AF, 1.5, 1518075558)
+            assert direct.mse() == s["mse"]

@@ -15,6 +15,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
+from mavlink_bridge.statustext import Reassembler  # noqa: E402
 from missions.items import MissionItem  # noqa: E402
 
 GCS_SYSID = 255
@@ -32,7 +33,8 @@ class GroundStation:
                                                dialect="common")
         self.mav = self.conn.mav
         self.ts, self.tc = target_system, target_component
-        self.statustexts: list[str] = []
+        self.statustexts: list[str] = []  # whole texts (long ones reassembled from chunks)
+        self._texts = Reassembler()
         self.reached: list[int] = []  # every MISSION_ITEM_REACHED seq, in order
         self.progress: list[tuple[int, int, int]] = []  # every MISSION_CURRENT (seq, total, state)
         self.last: dict[str, object] = {}
@@ -65,7 +67,9 @@ class GroundStation:
             kind = m.get_type()
             self.last[kind] = m
             if kind == "STATUSTEXT":
-                self.statustexts.append(m.text)
+                text = self._texts.feed(m)
+                if text is not None:
+                    self.statustexts.append(text)
             elif kind == "MISSION_ITEM_REACHED":
                 self.reached.append(m.seq)
             elif kind == "MISSION_CURRENT":
@@ -78,6 +82,21 @@ class GroundStation:
         deadline = time.monotonic() + seconds
         while time.monotonic() < deadline:
             self.recv(None, max(0.01, deadline - time.monotonic()))
+
+    def wait_text(self, part: str, timeout: float = 2.0, since: int = 0) -> str | None:
+        """The first whole STATUSTEXT (long ones reassembled from their chunks) that contains
+        ``part``, among those from index ``since`` of ``statustexts`` on or arriving within
+        ``timeout`` s; None if none does."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for text in self.statustexts[since:]:
+                if part in text:
+                    return text
+            since = len(self.statustexts)
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self.recv("STATUSTEXT", left)
 
     def wait_heartbeat(self, timeout: float = 10.0) -> Any:
         m = self.recv("HEARTBEAT", timeout, cond=lambda m: m.get_srcComponent() == self.tc)

@@ -52,6 +52,7 @@ from mavlink_bridge.hil import HilService
 from mavlink_bridge.link import Link
 from mavlink_bridge.mission import DEFAULT_RETRIES, DEFAULT_TIMEOUT, MissionService
 from mavlink_bridge.parameter import Param, ParameterService
+from mavlink_bridge.statustext import chunks
 from mavlink_bridge.telemetry import TelemetryService
 from missions.items import MAV_CMD_NAV_WAYPOINT, MissionError, MissionItem
 from missions.paths import PATH_NAMES, get_path
@@ -148,6 +149,7 @@ class Autopilot:
         self.flight: Flight | None = None
         self.wall0 = time.monotonic()
         self.stats = {"statustext": 0, "controller_errors": 0, "ignored": 0}
+        self._text_id = 0  # id of the last chunked STATUSTEXT
         self.hil = HilService(self)
         self.heartbeat = HeartbeatService(self)
         self.telemetry = TelemetryService(self)
@@ -700,8 +702,9 @@ class Autopilot:
     def statustext(self, severity: int, text: str) -> None:
         self.stats["statustext"] += 1
         print(f"tailsitter controller: {text}", file=sys.stderr, flush=True)
-        data = text.encode()[:50]
-        self.broadcast(self.mav.statustext_encode(severity, data))
+        self._text_id = self._text_id % 0xFFFF + 1
+        for data, msg_id, seq in chunks(text, self._text_id):  # long texts in MAVLink 2 chunks
+            self.broadcast(self.mav.statustext_encode(severity, data, msg_id, seq))
         if self.log is not None:  # MAV_SEVERITY 0..7 -> foxglove.Log FATAL .. DEBUG
             level = {0: 5, 1: 5, 2: 5, 3: 4, 4: 3, 5: 2, 6: 2}.get(severity, 1)
             self.log.event(self.flight.t if self.flight else 0.0, text, level, "tailsitter controller")

@@ -36,6 +36,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from controller.flat import flat_state
 from controller.registry import ALLOCATION, CONTROLLER_NAMES, allocation_error
+from mavlink_bridge.statustext import Reassembler
 from missions.items import MissionError, MissionItem
 from missions.paths import PATH_NAMES
 from missions.plan_io import Mission, MissionFileError, read_mission
@@ -337,7 +338,8 @@ class GroundStation:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=GCS_SYSID,
                                                source_component=GCS_COMPID, dialect="common")
         self.mav = self.conn.mav
-        self.statustexts: list[str] = []
+        self.statustexts: list[str] = []  # whole texts (long ones reassembled from chunks)
+        self._texts = Reassembler()
         self.reached: list[int] = []
         self.mission_states: list[int] = []
         self._next_hb = 0.0
@@ -363,7 +365,9 @@ class GroundStation:
                 continue
             kind = m.get_type()
             if kind == "STATUSTEXT":
-                self.statustexts.append(m.text)
+                text = self._texts.feed(m)
+                if text is not None:
+                    self.statustexts.append(text)
             elif kind == "MISSION_ITEM_REACHED":
                 self.reached.append(m.seq)
             elif kind == "MISSION_CURRENT":

@@ -170,9 +170,12 @@ def test_mission_upload_refused_where_the_inverse_is_singular():
                 assert code == ml.MAV_MISSION_ACCEPTED
             else:
                 assert code != ml.MAV_MISSION_ACCEPTED
-                # STATUSTEXT carries 50 characters: the item and the controller that refuses it.
-                assert any(t.startswith("Mission rejected: mission item") and "psi-dfl-rim" in t
-                           for t in g.statustexts), g.statustexts
+                # The whole reason, reassembled from STATUSTEXT chunks: the item, the controller,
+                # why, where, and what to do instead.
+                assert any(t.startswith("Mission rejected: mission item") and "psi-dfl-rim cannot "
+                           "fly it: the Psi-inverse is singular" in t
+                           and t.endswith("choose csfl or the other DFL") for t in g.statustexts), \
+                    g.statustexts
         finally:
             g.close()
             rig.stop()

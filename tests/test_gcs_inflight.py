@@ -88,7 +88,7 @@ def flight(tmp_path_factory):
             gcs.drain(0.2)
         seen["armed_gain"] = gcs.set_param("CTRL_T_P", 2.0)  # refused while armed
         assert gcs.command(ml.MAV_CMD_NAV_TAKEOFF) == ml.MAV_RESULT_ACCEPTED
-        gcs.recv("STATUSTEXT", 3.0, cond=lambda m: "into a loiter" in m.text)
+        assert gcs.wait_text("into a loiter", 3.0)
         seen["loiter_state"] = _current(gcs, lambda m: m.total == 4).mission_state
         gcs.drain(0.3)
         # 1. upload + start while loitering

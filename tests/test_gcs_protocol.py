@@ -90,8 +90,7 @@ def test_unsupported_commands(gcs):
     assert gcs.command(ml.MAV_CMD_NAV_LAND) == ml.MAV_RESULT_UNSUPPORTED
     n = len(gcs.statustexts)
     assert gcs.command(ml.MAV_CMD_NAV_TAKEOFF) == ml.MAV_RESULT_DENIED  # disarmed: the launcher holds on
-    gcs.recv("STATUSTEXT", 1.0)
-    assert any("Takeoff denied: arm first" in t for t in gcs.statustexts[n:])
+    assert gcs.wait_text("Takeoff denied: arm first", 1.0, since=n)
     gcs.mav.command_int_send(1, 1, 0, ml.MAV_CMD_DO_REPOSITION, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     ack = gcs.recv("COMMAND_ACK", 2.0, cond=lambda m: m.command == ml.MAV_CMD_DO_REPOSITION)
     assert ack.result == ml.MAV_RESULT_UNSUPPORTED
@@ -182,8 +181,7 @@ def test_modes_and_param_refused_while_armed(gcs):
     before = gcs.params()["SR_GPS_HZ"]
     n = len(gcs.statustexts)
     assert gcs.set_param("SR_GPS_HZ", before + 1) == before
-    gcs.recv("STATUSTEXT", 1.0)
-    assert any("disarm first" in t for t in gcs.statustexts[n:])
+    assert gcs.wait_text("disarm first", 1.0, since=n)
     assert gcs.arm(False) == 0
     assert gcs.set_param("SR_GPS_HZ", before + 1) == before + 1
 
@@ -212,8 +210,7 @@ def test_table_iii_refusal_at_arming():
         healthy = ml.MAV_SYS_STATUS_PREARM_CHECK
         assert g.recv("SYS_STATUS", 15.0, cond=lambda m: m.onboard_control_sensors_health & healthy)
         assert g.arm() == ml.MAV_RESULT_DENIED
-        g.recv("STATUSTEXT", 1.0)
-        assert any("may not fly take-off" in t for t in g.statustexts)
+        assert g.wait_text("may not fly take-off", 1.0)
     finally:
         g.close()
         rig.stop()

@@ -69,8 +69,7 @@ def test_controller_holds_the_input_on_a_non_finite_state():
         u = wire.controls_to_input(nxt.controls, AF)
         u_live = wire.controls_to_input(live.controls, AF)
         assert np.all(np.isfinite(u)) and abs(u[0] + u[1] - u_live[0] - u_live[1]) < 0.5
-        gcs.recv("STATUSTEXT", 3.0, cond=lambda m: "HIL state is not" in m.text)
-        assert any("HIL state is not" in t for t in gcs.statustexts)
+        assert gcs.wait_text("HIL state is not", 3.0)
     finally:
         sock.close()
         gcs.close()

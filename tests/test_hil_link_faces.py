@@ -105,8 +105,7 @@ def test_controller_answers_once_per_state(controller_face):
     # A restarted plant (its clock back at 0) is answered, disarmed, instead of being ignored.
     ans, _ = end.exchange(end.state_bytes(0))
     assert ans.time_usec == 0 and not ans.mode & 128
-    gcs.recv("STATUSTEXT", 2.0, cond=lambda m: "Plant restarted" in m.text)
-    assert any("Plant restarted" in t for t in gcs.statustexts)
+    assert gcs.wait_text("Plant restarted", 2.0)
 
 
 def test_plant_heartbeat_states_launcher_and_resend(tmp_path):

@@ -7,7 +7,12 @@ is listed as "not built") this flies ``--path`` from the eq (28) uncertainties o
   (dynamic controllers must be called in sequence, so the steps are timed in flight); median and
   99th percentile over all steps of ``--repeat`` flights;
 * real-time factor: simulated seconds / wall seconds of ``sitl.simulate.simulate`` (plant RK4 at
-  1 kHz, controller at ``--rate``, reference evaluation), untimed controller, best of the repeats.
+  1 kHz, controller at ``--rate``, reference evaluation), untimed controller, best of the repeats;
+* RIM's speed-up over NIM: the ratio of the median steps, and of the median cost of the inverse
+  alone (NIM's scipy solve against RIM's explicit solve and eq-21 update, on reference states).
+
+The first run after a change to a kernel module compiles it (numba, ``sitl.kernels_build``);
+the timings are of compiled code either way, as every kernel is compiled when imported.
 
 Prints a table, then one JSON line. Run:  .venv/bin/python benchmarks/bench_controllers.py
 """
@@ -79,9 +84,10 @@ def bench(name: str, path: str, duration: float, seed: int, rate: float, repeat:
     }
 
 
-def inverse_only_speedup(inverse: str, path: str, rate: float, points: int = 200) -> float:
+def inverse_only(inverse: str, path: str, rate: float, points: int = 400) -> dict[str, float]:
     """NIM's inverse (scipy root) against RIM's (explicit part, k'', and the eq-21 update), timed
-    on the same reference states, interleaved so that machine load hits both alike."""
+    on the same reference states, interleaved so that machine load hits both alike: the median
+    cost of each (us) and their ratio (medians: a preempted call does not count)."""
     from controller.dfl import DFL
     from controller.flat import flat_input, flat_state
 
@@ -90,7 +96,7 @@ def inverse_only_speedup(inverse: str, path: str, rate: float, points: int = 200
     af = load_airframe()
     ref = get_path(path)
     nim, rim = DFL(ref, af, rate, inverse, "nim"), DFL(ref, af, rate, inverse, "rim")
-    t_nim = t_rim = 0
+    t_nim, t_rim = [], []
     for k in range(points):
         s = ref.sigma(k / rate)
         xi, u = flat_state(s, af), flat_input(s, af)
@@ -101,12 +107,14 @@ def inverse_only_speedup(inverse: str, path: str, rate: float, points: int = 200
         t1 = time.perf_counter_ns()
         w = rim._measured(xi)
         w[rim.inv.gamma_idx] = rim.gamma
+        t1 = time.perf_counter_ns()
         k2, dk, J, Fa_inv = rim._solve_rim(w)
         rim._advance_lambda(xi, u, w, s.p[4], k2, dk, J, Fa_inv)
         t2 = time.perf_counter_ns()
-        t_nim += t1 - t0
-        t_rim += t2 - t1
-    return t_nim / t_rim
+        t_nim.append(t1 - t0)
+        t_rim.append(t2 - t1)
+    nim_us, rim_us = statistics.median(t_nim) / 1e3, statistics.median(t_rim) / 1e3
+    return {"nim_median_us": nim_us, "rim_median_us": rim_us, "speedup": nim_us / rim_us}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -155,11 +163,12 @@ def main(argv: list[str] | None = None) -> int:
     for inverse in ("psi", "theta"):
         nim, rim = by_name.get(f"{inverse}-dfl-nim"), by_name.get(f"{inverse}-dfl-rim")
         if nim and rim:
+            alone = inverse_only(inverse, args.path, args.rate)
             speedups[inverse] = {"step": nim["step_median_us"] / rim["step_median_us"],
-                                 "inverse_only": inverse_only_speedup(inverse, args.path, args.rate)}
+                                 "inverse_only": alone["speedup"], "inverse_us": alone}
             print(f"RIM speed-up over NIM ({inverse}-DFL), median step: "
-                  f"{speedups[inverse]['step']:.2f}x; the inverse alone: "
-                  f"{speedups[inverse]['inverse_only']:.2f}x")
+                  f"{speedups[inverse]['step']:.2f}x; the inverse alone: {alone['speedup']:.2f}x "
+                  f"({alone['nim_median_us']:.1f} us against {alone['rim_median_us']:.1f} us)")
     print(json.dumps({"benchmark": "controllers", "python": platform.python_version(),
                       "machine": platform.machine(), "control_rate": args.rate,
                       "duration": args.duration, "seed": args.seed, "repeat": args.repeat,

@@ -7,6 +7,7 @@ from typing import Protocol
 import numpy as np
 
 from controller.flat import FlatOutput, flat_input
+from controller.kernels import hold_compensated
 from sitl.airframe import Airframe
 
 
@@ -77,4 +78,6 @@ class HoldCompensation:
         t_next = t + self.dt
         u_next = flat_input(self.reference.sigma(t_next), self.airframe)
         self._cached = (t_next, u_next)
-        return u + 0.5 * (u_next - u_now)
+        out = np.empty(4)
+        hold_compensated(np.ascontiguousarray(u, dtype=np.float64), u_now, u_next, out)
+        return out

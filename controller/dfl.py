@@ -33,17 +33,18 @@ over to the other inverse and takes it back once clear (docs/controllers.md, "Ha
 
 from __future__ import annotations
 
-from math import exp, pi
+from math import exp
 
 import numpy as np
 from scipy.optimize import root
 
-from controller import _flat_codegen as gen
+from controller import dfl_kernels as kn
 from controller.base import Reference
 from controller.flat import FlatOutput, SingularFlatMapError, flat_input
 from controller.gains import DFLGains
 from sitl.airframe import Airframe
-from sitl.dynamics import euler_accels, euler_rates, xi_dot
+from sitl.dynamics import gimbal_lock_error
+from sitl.kernels import airframe_params
 
 NIM_XTOL = 1e-12  # relative step tolerance of scipy's hybrd on the 4 unknowns
 RIM_DAMPING = 0.1  # units of d k''/d lambda; see _advance_lambda
@@ -58,35 +59,19 @@ RIM_RESEED = 20.0  # |k''| beyond which the proxy is re-seeded by a numerical so
 # 4 x 4 block: nominally >= 0.046 on the turns, 0 on landing and take-off.
 HANDOVER = {"theta": (0.25, 0.45), "psi": (0.02, 0.03)}  # (OFF, ON)
 
-# Indices into w = (vx, vy, vz, psi, phi, theta, dpsi, dphi, dtheta, ax, ay, az, jx, jy, jz),
-# the arguments of the generated inverse_equations (residual rows A, B, C, D).
-_A = slice(9, 12)  # p''
-_J = slice(12, 15)  # p'''
+# w = (vx, vy, vz, psi, phi, theta, dpsi, dphi, dtheta, ax, ay, az, jx, jy, jz) holds the
+# arguments of the generated inverse_equations (residual rows A, B, C, D); see dfl_kernels.
 
 
-def small_inverse(M: np.ndarray, what: str) -> np.ndarray:
-    """Inverse of a 1x1, 2x2 or 3x3 matrix in closed form; SingularFlatMapError if singular."""
-    n = M.shape[0]
-    scale = float(np.abs(M).max())
-    if n == 1:
-        d = float(M[0, 0])
-        if not abs(d) > 1e-12 * max(scale, 1e-300) or d == 0.0:
-            raise SingularFlatMapError(f"{what} is singular here")
-        return np.array([[1.0 / d]])
-    if n == 2:
-        a, b, c, d = M.ravel().tolist()
-        det = a * d - b * c
-        if not abs(det) > 1e-12 * scale * scale:
-            raise SingularFlatMapError(f"{what} is singular here (det = {det:.3g})")
-        return np.array([[d, -b], [-c, a]]) / det
-    a, b, c, d, e, f, g, h, i = M.ravel().tolist()
-    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
-    det = a * A + b * B + c * C
-    if not abs(det) > 1e-12 * scale**3:
-        raise SingularFlatMapError(f"{what} is singular here (det = {det:.3g})")
-    return np.array([[A, -(b * i - c * h), b * f - c * e],
-                     [B, a * i - c * g, -(a * f - c * d)],
-                     [C, -(a * h - b * g), a * e - b * d]]) / det
+def _singular(what: str, size: int, det: float) -> SingularFlatMapError:
+    """The error of a singular block of ``size`` x ``size`` (dfl_kernels.small_inverse)."""
+    if size == 1:
+        return SingularFlatMapError(f"{what} is singular here")
+    return SingularFlatMapError(f"{what} is singular here (det = {det:.3g})")
+
+
+def _index(values: list[int]) -> np.ndarray:
+    return np.array(values, dtype=np.int64)
 
 
 class _Inverse:
@@ -104,38 +89,32 @@ class _Inverse:
             self.gamma_idx = [11, 14]  # z'', z'''
         else:
             raise ValueError(f"unknown inverse {name!r}; choose psi or theta")
+        self.which = kn.PSI if name == "psi" else kn.THETA
         self.unknown_idx = self.expl_idx + self.lam_idx  # the non-trivial part of zeta
         known = set(self.unknown_idx)
         self.rest_idx = [i for i in range(15) if i not in known]  # state-driven and gamma entries
         self.off, self.on = HANDOVER[name]
-        # Index blocks of the 4 x 15 Jacobian, built once (np.ix_ is slow on the hot path).
-        self.ix_expl = np.ix_(self.expl_rows, self.expl_idx)
-        self.ix_expl_lam = np.ix_(self.expl_rows, self.lam_idx)
-        self.ix_expl_rest = np.ix_(self.expl_rows, self.rest_idx)
-        self.ix_k_expl = np.ix_(self.k_rows, self.expl_idx)
-        self.ix_k_lam = np.ix_(self.k_rows, self.lam_idx)
-        self.ix_k_rest = np.ix_(self.k_rows, self.rest_idx)
+        # The same index sets as arrays, for the kernels.
+        self.spec = kn.inverse_spec(self.which, self.expl_idx, self.expl_rows, self.lam_idx, self.k_rows,
+                                    self.rest_idx, self.gamma_idx)
+        self.a_gamma, self.a_unknown = _index(self.gamma_idx), _index(self.unknown_idx)
+        # The block whose conditioning decides the hand-over: Theta J_h = d(A, B)/d(x'', y'').
+        self.a_cond_rows = _index([0, 1] if name == "theta" else [0, 1, 2, 3])
+        self.a_cond_cols = _index([9, 10] if name == "theta" else self.unknown_idx)
+        self.lam_keys = tuple(f"lambda{i}" for i in range(len(self.lam_idx)))
+        self.k2_keys = tuple(f"k2_{i}" for i in range(len(self.k_rows)))
 
     def conditioning(self, J: np.ndarray) -> float:
         """|normalised determinant| of this inverse's block of the Jacobian J of the affine
         equations (columns scaled to unit norm; 0 on the singular set). The block depends on the
         measured state only, not on the jet (docs/controllers.md)."""
-        B = J[:2, 9:11] if self.name == "theta" else J[:, self.unknown_idx]
-        norms = np.sqrt((B * B).sum(axis=0))
-        if not np.all(norms > 0):
-            return 0.0
-        return abs(float(np.linalg.det(B / norms)))
-
-    def gamma_rate(self, gamma: np.ndarray, nu: np.ndarray) -> np.ndarray:
-        if self.name == "psi":
-            return nu[0:2].copy()  # (x''', y''')' = (nu_x, nu_y): Gamma selects nu_x, nu_y
-        return np.array([gamma[1], nu[2]])  # (z'', z''')' = (z''', nu_z)
+        return kn.conditioning(np.ascontiguousarray(J, dtype=np.float64), self.a_cond_rows, self.a_cond_cols)
 
     def advance_gamma(self, gamma: np.ndarray, nu: np.ndarray, dt: float) -> np.ndarray:
         """Exact integration of gamma over a hold interval with nu held."""
-        if self.name == "psi":
-            return gamma + dt * nu[0:2]
-        return np.array([gamma[0] + dt * gamma[1] + 0.5 * dt * dt * nu[2], gamma[1] + dt * nu[2]])
+        out = np.empty(2)
+        kn.advance_gamma(self.which, np.ascontiguousarray(gamma, dtype=np.float64), nu, dt, out)
+        return out
 
 
 class DFL:
@@ -151,6 +130,7 @@ class DFL:
         alpha: float = RIM_ALPHA,
         gains: DFLGains | None = None,
         handover: bool = True,
+        project_gamma: bool = True,
     ) -> None:
         if method not in ("nim", "rim"):
             raise ValueError(f"unknown inverse method {method!r}; choose nim or rim")
@@ -170,9 +150,11 @@ class DFL:
         self.dt = 1.0 / control_rate
         self.alpha = alpha
         self.newton_factor = 1.0 - exp(-alpha * self.dt)
+        self._coef = np.array([self.newton_factor, self.dt, RIM_DAMPING])  # for dfl_kernels.advance_lambda
         self.gains = gains or DFLGains.paper(control_rate)
-        self._K = np.vstack([self.gains.xy, self.gains.xy, self.gains.z])  # (3, 4)
-        self._phys = (airframe.m, airframe.g, airframe.kL)
+        self._K = np.vstack([self.gains.xy, self.gains.xy, self.gains.z]).astype(np.float64)  # (3, 4)
+        self._k_psi = (float(self.gains.psi[0]), float(self.gains.psi[1]))
+        self._prm = airframe_params(airframe)
         self._u_min, self._u_max = np.array(airframe.input_min), np.array(airframe.input_max)
         # Controller states: gamma (and lambda for RIM) start on the reference at t = 0.
         s0 = reference.sigma(0.0)
@@ -181,41 +163,44 @@ class DFL:
         self.lam = jet0[np.array(self.inv.lam_idx) - 9].copy()
         self._guess = jet0[np.array(self.inv.unknown_idx) - 9].copy()  # NIM warm start
         self.internals: dict[str, float] = {}
+        # While the Psi-inverse is active: keep the thrust-axis acceleration a state of the
+        # controller's chain (_project_gamma). _p2_pred is the chain's p'' predicted for the next
+        # step (None: take it from the exact inverse).
+        self.project_gamma = project_gamma
+        self._p2_pred: np.ndarray | None = None
+        self._projection = 0.0  # |change of gamma| of the last projection, in m/s^3
 
     # -- the inverse -----------------------------------------------------------------------
-    def _measured(self, xi: np.ndarray) -> np.ndarray:
-        """w with the state entries filled (v, angles, angle rates) and p'', p''' zero."""
+    def _measured(self, xi: np.ndarray, gamma: np.ndarray | None = None) -> np.ndarray:
+        """w with the state entries filled (v, angles, angle rates), the active inverse's gamma
+        when given, and the rest of p'', p''' zero."""
+        xi = np.ascontiguousarray(xi, dtype=np.float64)
         w = np.zeros(15)
-        w[0:3] = xi[6:9]
-        w[3:6] = xi[3:6]
-        w[6:9] = euler_rates(xi[4], xi[5], xi[9:12])
+        if gamma is None:
+            status = kn.measured(xi, w[:0], self.inv.a_gamma[:0], w)
+        else:
+            status = kn.measured(xi, np.ascontiguousarray(gamma, dtype=np.float64), self.inv.a_gamma, w)
+        if status == kn.GIMBAL_LOCK:
+            raise gimbal_lock_error(float(xi[4]))
+        if status == kn.DOMAIN:
+            raise ValueError("math domain error")
         return w
 
     def _equations(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        out = gen.inverse_equations(*w.tolist(), *self._phys)
-        return np.array(out[0:4]), np.array(out[4:]).reshape(4, 15)
+        """Residuals (A, B, C, D) at w and their Jacobian (4 x 15) w.r.t. w."""
+        G, J = np.empty(4), np.empty((4, 15))
+        kn.equations(np.ascontiguousarray(w, dtype=np.float64), self._prm, G, J)
+        return G, J
 
     def _solve_nim(self, w: np.ndarray) -> None:
         """Fill the unknown entries of w by solving Xi(zeta, gamma) = xi numerically."""
-        idx = self.inv.unknown_idx
-        cols = [i - 9 for i in idx]
+        idx = self.inv.a_unknown
         target = np.array([w[4], w[5], w[7], w[8]])  # phi, theta, dphi, dtheta
-        vx, vy, vz, psi = w[0:4].tolist()
-        dpsi = float(w[6])
-        m, g, kL = self._phys
-        sgn_box = [1.0]
+        prm = self._prm
 
         def residual(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            ww = w.copy()
-            ww[idx] = x
-            ax, ay, az, jx, jy, jz = ww[9:15].tolist()
-            sgn = 1.0 if az + g > 0 else -1.0
-            sgn_box[0] = sgn
-            out = gen.attitude_rates_jacobian(vx, vy, vz, ax, ay, az, psi, m, g, kL, sgn,
-                                              jx, jy, jz, dpsi)
-            r = np.array(out[0:4]) - target
-            r[1] = (r[1] + pi) % (2 * pi) - pi
-            J = np.array(out[4:]).reshape(4, 6)[:, cols]
+            r, J = np.empty(4), np.empty((4, 4))
+            kn.nim_residual(x, w, idx, target, prm, r, J)
             return r, J
 
         sol = root(residual, self._guess, jac=True, method="hybr", options={"xtol": NIM_XTOL})
@@ -233,50 +218,40 @@ class DFL:
         """Fill zeta' = k'(xi, gamma, lambda) (eq 18).
 
         Returns k'' (eq 19), d_lambda k'', the Jacobian J of the equations at the solution and
-        the inverse of their zeta' block."""
+        the inverse of their zeta' block. The explicit equations are affine in zeta' with a block
+        that does not depend on zeta': one linear solve is exact (dfl_kernels.rim_solve)."""
         inv = self.inv
-        w[inv.lam_idx] = self.lam
-        G, J = self._equations(w)
-        # The explicit equations are affine in zeta' with a block Fa that does not depend on
-        # zeta': one linear solve is exact.
-        Fa_inv = small_inverse(J[inv.ix_expl], f"{self.name}: explicit inverse k'")
-        delta = -(Fa_inv @ G[inv.expl_rows])
-        w[inv.expl_idx] += delta
-        # The Jacobian's state columns do depend on zeta': evaluate them at the solution.
-        G, J = self._equations(w)
-        k2 = G[inv.k_rows]
-        Ka = J[inv.ix_k_expl]
-        # d zeta'/d lambda from the explicit equations, then the total d k''/d lambda.
-        dk_dlam = J[inv.ix_k_lam] - Ka @ (Fa_inv @ J[inv.ix_expl_lam])
+        n, m = len(inv.expl_idx), len(inv.lam_idx)
+        k2, dk_dlam, J, Fa_inv = np.empty(m), np.empty((m, m)), np.empty((4, 15)), np.empty((n, n))
+        status, det = kn.rim_solve(w, np.ascontiguousarray(self.lam, dtype=np.float64), inv.spec, self._prm,
+                                   k2, dk_dlam, J, Fa_inv)
+        if status != kn.OK:
+            raise _singular(f"{self.name}: explicit inverse k'", len(inv.expl_idx), det)
         return k2, dk_dlam, J, Fa_inv
 
     def _advance_lambda(self, xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: np.ndarray,
                         k2: np.ndarray, dk_dlam: np.ndarray, J: np.ndarray,
                         Fa_inv: np.ndarray) -> None:
-        """Eq (21) over one hold interval."""
+        """Eq (21) over one hold interval. The Newton step uses the damped (Levenberg-Marquardt)
+        inverse of d k''/d lambda: the plain step of eq (21) where it is well conditioned, bounded
+        where d k''/d lambda passes through zero (off the nominal path the Psi-inverse has singular
+        points besides those of section III-F)."""
         inv = self.inv
-        xidot = xi_dot(xi, u, self.af)
-        wdot = np.zeros(15)
-        wdot[0:3] = xidot[6:9]
-        wdot[3:6] = w[6:9]
-        wdot[6:9] = euler_accels(xi[4], xi[5], tuple(w[6:9].tolist()), xi[9:12], xidot[9:12])
-        wdot[inv.gamma_idx] = inv.gamma_rate(self.gamma, nu)
-        wrest = wdot[inv.rest_idx]
-        # d/dt of zeta' with lambda held (implicit differentiation of the explicit equations),
-        # then the total d/dt of k'' with lambda held: d_xi k'' xi' + d_gamma k'' gamma'.
-        dzeta = -(Fa_inv @ (J[inv.ix_expl_rest] @ wrest))
-        k2_dot = J[inv.ix_k_rest] @ wrest + J[inv.ix_k_expl] @ dzeta
-        step = self.newton_factor * k2 + self.dt * k2_dot
-        # Damped (Levenberg-Marquardt) inverse of d k''/d lambda: the plain Newton step of eq (21)
-        # where it is well conditioned, bounded where d k''/d lambda passes through zero (off the
-        # nominal path the Psi-inverse has singular points besides those of section III-F).
-        M = dk_dlam
-        reg = M.T @ M + (RIM_DAMPING**2) * np.eye(M.shape[0])
-        self.lam = self.lam - small_inverse(reg, f"{self.name}: d k''/d lambda") @ (M.T @ step)
-        self.internals = {
-            **{f"lambda{i}": float(v) for i, v in enumerate(self.lam)},
-            **{f"k2_{i}": float(v) for i, v in enumerate(k2)},
-        }
+        lam = np.empty(len(inv.lam_idx))
+        gamma = np.ascontiguousarray(self.gamma, dtype=np.float64)
+        if self._projecting():  # eq (21) on k'' predicted through the projection (_project_gamma)
+            status, det = kn.advance_lambda_projected(
+                xi, u, w, nu, gamma, k2, np.ascontiguousarray(self.lam, dtype=np.float64), inv.spec,
+                self._coef, self._prm, lam)
+        else:
+            status, det = kn.advance_lambda(
+                xi, u, w, nu, gamma, k2, dk_dlam, J, Fa_inv,
+                np.ascontiguousarray(self.lam, dtype=np.float64), inv.spec, self._coef, self._prm, lam)
+        if status != kn.OK:
+            raise _singular(f"{self.name}: d k''/d lambda", len(inv.lam_idx), det)
+        self.lam = lam
+        self.internals = dict(zip(inv.lam_keys, lam.tolist()))
+        self.internals.update(zip(inv.k2_keys, k2.tolist()))
 
     def _solve_rim_seeded(self, w: np.ndarray) -> tuple[np.ndarray, ...]:
         """RIM's solve; the proxy is first re-seeded by a numerical solve after a hand-over, or
@@ -284,7 +259,7 @@ class DFL:
         Newton step leaves the region where eq (27) holds)."""
         if not self._reseed:
             out = self._solve_rim(w)
-            if np.all(np.abs(out[0]) < RIM_RESEED):
+            if all(abs(v) < RIM_RESEED for v in out[0].tolist()):
                 return out
         idx = self.inv.unknown_idx
         G, J = self._equations(w)
@@ -319,33 +294,83 @@ class DFL:
         self._reseed = self.method == "rim"
         self.handovers += 1
 
+    def _projecting(self) -> bool:
+        return self.project_gamma and self.inv.name == "psi"
+
+    def _project_gamma(self, xi: np.ndarray) -> None:
+        """Psi: the smallest change of gamma = (x''', y''') that makes the inverse's p'' the point
+        closest to the chain's own prediction p''_k = p'' + dt p''' + dt^2/2 nu (of step k-1) on
+        the line of accelerations compatible with the measured attitude (eqs A, B).
+
+        With gamma held, the Psi-inverse reconstructs the thrust-axis component of p'' from the
+        measured attitude rates through eq C, whose coefficient of x'', y'' is psi' (pi/10 1/s on
+        the turns): the input noise's kick to omega (mostly the yaw moment l (T2 - T1)) enters the
+        chain at p'' with that gain and is fed back with K2. Keeping that component on the
+        chain's integrator (as Theta's gamma = (z'', z''') does) moves the kick to p''' (x''',
+        y''' through this change; z''' from the inverse). Noise-free the inverse already returns
+        the prediction. For RIM the projection goes through RIM's own map (A, B, C at the proxy):
+        through the exact 4 x 4 solve it fights the proxy (docs/controllers.md)."""
+        w = self._measured(xi, self.gamma)
+        if self.method == "rim":
+            w[self.inv.lam_idx] = self.lam
+        gamma = np.array(self.gamma, dtype=np.float64)
+        status, change = kn.project_gamma(w, self.inv.spec, self._prm, self._p2_pred,
+                                          self.method == "nim", gamma)
+        if status != kn.OK:
+            raise SingularFlatMapError(f"{self.name}: the Psi-inverse is singular here")
+        self.gamma = gamma
+        self._projection = change
+
+    def _exact_p2(self, xi: np.ndarray) -> np.ndarray:
+        """p'' of the Psi-inverse at (xi, gamma) by one linear solve (eqs A-D are affine)."""
+        G, J = self._equations(self._measured(xi, self.gamma))
+        try:
+            return -np.linalg.solve(J[:, self.inv.unknown_idx], G)[0:3]
+        except np.linalg.LinAlgError as exc:
+            raise SingularFlatMapError(f"{self.name}: the Psi-inverse is singular here") from exc
+
+    def _input(self, t: float, xi: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Virtual input nu (eqs 13-14, errata E9) and the input u = Upsilon(chi, nu) (eq 15),
+        clipped to the actuators' limits (the DFL commands, and RIM predicts with, what can be
+        applied)."""
+        ref = self.reference.sigma(t)
+        ref_p = np.ascontiguousarray(ref.p, dtype=np.float64)
+        ref_psi = np.ascontiguousarray(ref.psi, dtype=np.float64)
+        u, nu = np.empty(4), np.empty(3)
+        try:
+            status = kn.feedback(xi, w, ref_p, ref_psi, self._K, *self._k_psi, self._prm, self._u_min,
+                                 self._u_max, u, nu)
+        except ZeroDivisionError:
+            status = kn.FLAT
+        if status >= kn.FLAT:  # Upsilon is undefined on this jet: raise the flat map's error
+            flat_input(FlatOutput(*kn.input_jet(xi, w, ref_p, ref_psi, self._K, *self._k_psi)), self.af)
+        if status != kn.OK:
+            raise SingularFlatMapError(f"{self.name}: the flat input is not finite at t = {t:.3f} s")
+        return u, nu
+
     # -- the control law -------------------------------------------------------------------
     def step(self, t: float, xi: np.ndarray) -> np.ndarray:
-        w = self._measured(xi)
-        w[self.inv.gamma_idx] = self.gamma
+        xi = np.ascontiguousarray(xi, dtype=np.float64)
+        if self._projecting():
+            if self._p2_pred is None:  # first step: the chain's p'' starts as the exact inverse's
+                self._p2_pred = self._exact_p2(xi)
+            self._project_gamma(xi)
+        w = self._measured(xi, self.gamma)
         if self.method == "nim":
             self._solve_nim(w)
             J = self._equations(w)[1] if self.secondary is not None else None
         else:
             k2, dk_dlam, J, Fa_inv = self._solve_rim_seeded(w)
         new_inv = self._select_inverse(J) if self.secondary is not None else None
-        ref = self.reference.sigma(t)
-        chi = np.vstack([xi[0:3], w[0:3], w[_A], w[_J]])  # (4, 3): p, p', p'', p'''
-        err = chi - ref.p[0:4]
-        nu = ref.p[4] - np.einsum("ik,ki->i", self._K, err)
-        dpsi_err = ((xi[3] - ref.psi[0] + pi) % (2 * pi)) - pi
-        nu_psi = ref.psi[2] - self.gains.psi[0] * dpsi_err - self.gains.psi[1] * (w[6] - ref.psi[1])
-        p = np.vstack([chi, nu[None, :]])
-        u = flat_input(FlatOutput(p, np.array([xi[3], w[6], nu_psi])), self.af)
-        if not np.all(np.isfinite(u)):
-            raise SingularFlatMapError(f"{self.name}: the flat input is not finite at t = {t:.3f} s")
-        # The actuators saturate: command (and, for RIM, predict with) what can be applied.
-        u = np.minimum(np.maximum(u, self._u_min), self._u_max)
+        u, nu = self._input(t, xi, w)
         if new_inv is not None:
             self._hand_over(new_inv, w)
         elif self.method == "rim":
             self._advance_lambda(xi, u, w, nu, k2, dk_dlam, J, Fa_inv)
         self.gamma = self.inv.advance_gamma(self.gamma, nu, self.dt)
+        self._p2_pred = w[9:12] + self.dt * w[12:15] + (0.5 * self.dt * self.dt) * nu
+        if self._projecting():
+            self.internals["gamma_projection"] = self._projection
         self.internals["inverse"] = 0.0 if self.inv.name == "psi" else 1.0
         self.internals["handovers"] = float(self.handovers)
         self.internals["reseeds"] = float(self.reseeds)

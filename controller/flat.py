@@ -8,18 +8,12 @@ eqs (1)-(3) and (9). Where a map is undefined it raises ``SingularFlatMapError``
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import cos, sin, sqrt
 
 import numpy as np
 
-from controller import _flat_codegen as gen
+from controller import flat_kernels as k
 from sitl.airframe import Airframe
-from sitl.dynamics import body_rate_jet
-
-# Below these magnitudes a map is treated as undefined (units: N for forces, m^2/s^2 for v_x |v|).
-FORCE_EPS = 1e-9
-AIRFLOW_EPS = 1e-9
-SPEED_EPS = 1e-9
+from sitl.kernels import airframe_params
 
 
 class SingularFlatMapError(ValueError):
@@ -44,103 +38,57 @@ class AttitudeJet:
     ddq: np.ndarray
 
 
-def _sign_fz(az: float, af: Airframe) -> float:
-    fz = af.m * (az + af.g)
-    if abs(fz) < FORCE_EPS:
+def _arrays(s: FlatOutput) -> tuple[np.ndarray, np.ndarray]:
+    p = np.ascontiguousarray(s.p, dtype=np.float64)
+    psi = np.ascontiguousarray(s.psi, dtype=np.float64)
+    if p.shape != (5, 3) or psi.shape != (3,):
+        raise ValueError(f"sigma needs p of shape (5, 3) and psi of shape (3,), got {p.shape}, {psi.shape}")
+    return p, psi
+
+
+def _run(kernel, s: FlatOutput, af: Airframe, out: np.ndarray) -> np.ndarray:
+    """Call a flat-map kernel of ``controller.flat_kernels`` into ``out``; SingularFlatMapError
+    where the map is undefined."""
+    p, psi = _arrays(s)
+    try:
+        status = kernel(p, psi, airframe_params(af), out)
+    except ZeroDivisionError:
+        raise SingularFlatMapError(f"eq (8) undefined at p' = {s.p[1]}, p'' = {s.p[2]}") from None
+    if status == k.OK:
+        return out
+    (vx, vy, vz), (ax, ay, az) = p[1].tolist(), p[2].tolist()
+    if status == k.FORCE:
+        fz = af.m * (az + af.g)
         raise SingularFlatMapError(
             f"eq (7) undefined: f'_z = m (z'' + g) = {fz:.3g} N (vertical acceleration z'' = {az} "
             "m/s^2 equals -g)"
         )
-    return 1.0 if fz > 0 else -1.0
-
-
-def _check_speed(vx: float, vy: float, vz: float) -> None:
-    if vx * vx + vy * vy + vz * vz < SPEED_EPS**2:
+    if status == k.SPEED:
         raise SingularFlatMapError(
             f"eq (8) rates undefined at |v| = 0: the aerodynamic terms k |v| v are not "
             f"differentiable there (v = ({vx}, {vy}, {vz}) m/s)"
         )
-
-
-def _check_theta(ax: float, ay: float, az: float, theta: float) -> None:
-    if not np.isfinite(theta):
+    if status == k.THETA:
         raise SingularFlatMapError(f"eq (8) undefined at p'' = ({ax}, {ay}, {az})")
+    if status == k.OVERFLOW:
+        raise OverflowError(f"flat map out of the float range at p' = {s.p[1]}, p'' = {s.p[2]}")
+    raise SingularFlatMapError(
+        f"eq (9) undefined: v'''_x |v| = {out[0]:.3g} m^2/s^2 (no chordwise airflow, the elevons "
+        "have no authority)"
+    )
 
 
 def attitude_jet(s: FlatOutput, af: Airframe) -> AttitudeJet:
     """Attitude and its first two derivatives from sigma up to p'''' and psi'' (eqs 7, 8)."""
-    (vx, vy, vz), (ax, ay, az), (jx, jy, jz), (sx, sy, sz) = (s.p[k].tolist() for k in range(1, 5))
-    psi, dpsi, ddpsi = s.psi.tolist()
-    sgn = _sign_fz(az, af)
-    _check_speed(vx, vy, vz)
-    try:
-        phi, theta, dphi, dtheta, ddphi, ddtheta = gen.attitude_accels(
-            vx, vy, vz, ax, ay, az, psi, af.m, af.g, af.kL, sgn, jx, jy, jz, dpsi, sx, sy, sz, ddpsi
-        )
-    except (ZeroDivisionError, ValueError):
-        raise SingularFlatMapError(f"eq (8) undefined at p' = {s.p[1]}, p'' = {s.p[2]}") from None
-    _check_theta(ax, ay, az, theta)
-    return AttitudeJet(
-        np.array([psi, phi, theta]), np.array([dpsi, dphi, dtheta]), np.array([ddpsi, ddphi, ddtheta])
-    )
+    q, dq, ddq = _run(k.attitude_jet, s, af, np.empty((3, 3)))
+    return AttitudeJet(q, dq, ddq)
 
 
 def flat_state(s: FlatOutput, af: Airframe) -> np.ndarray:
     """Xi[sigma] (eq 10): the 12-state xi = (p, q, v, omega''') from p..p''' and psi, psi'."""
-    (vx, vy, vz), (ax, ay, az), (jx, jy, jz) = (s.p[k].tolist() for k in range(1, 4))
-    psi, dpsi = float(s.psi[0]), float(s.psi[1])
-    sgn = _sign_fz(az, af)
-    _check_speed(vx, vy, vz)
-    try:
-        phi, theta, dphi, dtheta = gen.attitude_rates(
-            vx, vy, vz, ax, ay, az, psi, af.m, af.g, af.kL, sgn, jx, jy, jz, dpsi
-        )
-    except (ZeroDivisionError, ValueError):
-        raise SingularFlatMapError(f"eq (8) undefined at p' = {s.p[1]}, p'' = {s.p[2]}") from None
-    _check_theta(ax, ay, az, theta)
-    cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)
-    x, y, z = s.p[0].tolist()
-    return np.array(
-        [
-            x, y, z, psi, phi, theta, vx, vy, vz,
-            -sth * cph * dpsi + cth * dphi,  # eq (1)
-            sph * dpsi + dtheta,
-            cth * cph * dpsi + sth * dphi,
-        ]
-    )
+    return _run(k.flat_state, s, af, np.empty(12))
 
 
 def flat_input(s: FlatOutput, af: Airframe) -> np.ndarray:
     """Upsilon[sigma] (eqs 8b, 9): u = (T1, T2, delta1, delta2) from p'..p'''' and psi..psi''."""
-    jet = attitude_jet(s, af)
-    _, phi, theta = jet.q.tolist()
-    dpsi, dphi, dtheta = jet.dq.tolist()
-    ddpsi, ddphi, ddtheta = jet.ddq.tolist()
-    psi = float(s.psi[0])
-    cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
-    # Body rate, eq (1), and its time derivative.
-    wx, wy, wz, dwx, dwy, dwz = body_rate_jet(phi, theta, dpsi, dphi, dtheta, ddpsi, ddphi, ddtheta)
-    # Torque from eq (2).
-    Ixx, Iyy, Izz = af.Ixx, af.Iyy, af.Izz
-    tx = Ixx * dwx + (Izz - Iyy) * wy * wz
-    ty = Iyy * dwy + (Ixx - Izz) * wz * wx
-    tz = Izz * dwz + (Iyy - Ixx) * wx * wy
-    # Body-frame force and velocity: first column of R (eq 8b: T = f'''_x + k_D v'''_x |v|).
-    vx, vy, vz = s.p[1].tolist()
-    ax, ay, az = s.p[2].tolist()
-    r1x, r1y, r1z = cps * cth - sps * sph * sth, sps * cth + cps * sph * sth, -cph * sth
-    V = sqrt(vx * vx + vy * vy + vz * vz)
-    bx = r1x * vx + r1y * vy + r1z * vz
-    m = af.m
-    T = m * (r1x * ax + r1y * ay + r1z * (az + af.g)) + af.kD * bx * V
-    q = bx * V
-    if abs(q) < AIRFLOW_EPS:
-        raise SingularFlatMapError(
-            f"eq (9) undefined: v'''_x |v| = {q:.3g} m^2/s^2 (no chordwise airflow, the elevons "
-            "have no authority)"
-        )
-    # Eq (9).
-    dT = (af.k3 / af.k1 * tx - tz) / (2.0 * af.l)
-    d1 = (ty / af.k2 - tx / af.k1) / (2.0 * q)
-    d2 = (tx / af.k1 + ty / af.k2) / (2.0 * q)
-    return np.array([0.5 * T + dT, 0.5 * T - dT, d1, d2])
+    return _run(k.flat_input, s, af, np.empty(4))

@@ -56,6 +56,7 @@ def make_controller(
     hold_compensation: bool = True,
     params: Mapping[str, float] | None = None,
     handover: bool = True,
+    project_gamma: bool = True,
 ) -> Controller:
     """Build the named controller for ``reference`` with the controller-side ``airframe``.
 
@@ -65,9 +66,11 @@ def make_controller(
     (``controller.base.HoldCompensation``). With ``handover`` (the default) a DFL hands over
     between its Psi- and Theta-inverse near the singular set of the one it flies
     (``controller.dfl.HANDOVER``, docs/controllers.md); without, it flies its own inverse only,
-    as the paper's.
+    as the paper's. With ``project_gamma`` (the default) the Psi-inverse keeps the thrust-axis
+    acceleration on the controller's chain (``controller.dfl.DFL._project_gamma``); without, its
+    gamma is the paper's plain integrator of nu.
     """
-    law = build_law(name, reference, airframe, control_rate, params, handover)
+    law = build_law(name, reference, airframe, control_rate, params, handover, project_gamma)
     if not hold_compensation:
         return law
     return HoldCompensation(law, reference, airframe, control_rate)
@@ -89,7 +92,8 @@ def _resolve(name: str, params: Mapping[str, float] | None) -> dict[str, float]:
 
 
 def build_law(name: str, reference: Reference, airframe: Airframe, control_rate: float,
-              params: Mapping[str, float] | None = None, handover: bool = True) -> Controller:
+              params: Mapping[str, float] | None = None, handover: bool = True,
+              project_gamma: bool = True) -> Controller:
     """The named control law itself, evaluated at the sampling instants."""
     p = _resolve(name, params)
     if name == "open-loop":
@@ -104,7 +108,8 @@ def build_law(name: str, reference: Reference, airframe: Airframe, control_rate:
     inverse, _, method = name.split("-")
     gains = DFLGains.paper(control_rate, q_xy=p["q_xy"], q_z=p["q_z"], r=p["r"], t_psi=p["t_psi"])
     return DFL(reference, airframe, control_rate, inverse, method,
-               alpha=p.get("alpha", 100.0), gains=gains, handover=handover)
+               alpha=p.get("alpha", 100.0), gains=gains, handover=handover,
+               project_gamma=project_gamma)
 
 
 def controller_gains(name: str, control_rate: float,

@@ -25,6 +25,7 @@ from missions.plan_io import Mission, MissionFileError, write_plan, write_waypoi
 from sitl.airframe import Airframe, load_airframe
 from sitl.cliutil import UsageError, positive, seed_arg
 from sitl.geodesy import Home
+from sitl.kernels_build import warm
 from sitl.plant import DEFAULT_PHYSICS_RATE
 from sitl.simulate import DEFAULT_CONTROL_RATE, tracking_mse
 
@@ -341,6 +342,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise UsageError(f"cannot listen on the API port {api.host}:{api.port} for the scripted "
                              f"flight ({exc}); is a ground station on it? pick another --api-url") from None
+    # The numba kernels compile here, once, not in the two processes (which would each wait for
+    # the other's compile and miss the heartbeat wait): docs/launcher.md.
+    warm(lambda m: print(f"tailsitter launch: {m}", file=sys.stderr, flush=True))
     procs: dict[str, subprocess.Popen] = {}
     status, code = "ok", 0
     interrupted = False

@@ -200,7 +200,10 @@ class Autopilot:
              if "hold_compensation" in _MAKE_CONTROLLER_ARGS else []) + (
             [Param("DFL_HANDOVER", 1.0, 0, 1, True,
                    "DFL hand-over between the Psi- and Theta-inverse near a singular set (1 on, 0 off)")]
-            if "handover" in _MAKE_CONTROLLER_ARGS else []) + self._gain_params() + [
+            if "handover" in _MAKE_CONTROLLER_ARGS else []) + (
+            [Param("DFL_PSI_PROJ", 1.0, 0, 1, True,
+                   "Psi-inverse: thrust-axis acceleration kept on the chain (1 on, 0 off)")]
+            if "project_gamma" in _MAKE_CONTROLLER_ARGS else []) + self._gain_params() + [
             Param(n, v, 0, 50, False, "stream rate, Hz (0 off)") for n, v in STREAM_PARAMS]
 
     def _gain_params(self) -> list[Param]:
@@ -233,6 +236,8 @@ class Autopilot:
             opts["hold_compensation"] = bool(self.params.get("CTRL_HOLDCOMP"))
         if "handover" in _MAKE_CONTROLLER_ARGS:
             opts["handover"] = bool(self.params.get("DFL_HANDOVER"))
+        if "project_gamma" in _MAKE_CONTROLLER_ARGS:
+            opts["project_gamma"] = bool(self.params.get("DFL_PSI_PROJ"))
         if "params" in _MAKE_CONTROLLER_ARGS:
             keys = TUNABLES.get(name or self.controller_name, {})
             opts["params"] = {key: float(self.params.get(pname)) for pname, key in GAIN_PARAMS

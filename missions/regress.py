@@ -42,6 +42,7 @@ from missions.paths import PATH_NAMES
 from missions.plan_io import Mission, MissionFileError, read_mission
 from missions.reference import MissionReference, build_reference
 from sitl.airframe import Airframe, load_airframe
+from sitl.kernels_build import warm
 from sitl.simulate import DEFAULT_CONTROL_RATE, tracking_mse
 
 FILES_DIR = Path(__file__).resolve().parent / "files"
@@ -611,6 +612,8 @@ def check(res: Result, bounds: Bounds) -> Result:
 def run(cases: list[Case], settings: Settings, jobs: int = 1,
         on_result: Callable[[Result], None] | None = None) -> list[Result]:
     """Fly every case (``jobs`` at a time); results in the order of ``cases``."""
+    # The numba kernels compile here, once, not in the first flight's processes (docs/launcher.md).
+    warm(lambda m: print(f"tailsitter regress: {m}", file=sys.stderr, flush=True))
     lock = threading.Lock()
 
     def one(case: Case) -> Result:

@@ -55,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="apply the law's output as is (no feed-forward hold correction)")
     sim.add_argument("--no-handover", action="store_true",
                      help="a DFL flies its own inverse only, with no hand-over near its singular set")
+    sim.add_argument("--no-gamma-projection", action="store_true",
+                     help="the Psi-inverse's gamma as the paper's plain integrator (no projection)")
     sim.add_argument("--csv", type=Path, default=None, help="write one row per control step")
     sim.add_argument("--log", type=Path, default=None, metavar="FILE.mcap",
                      help="write an MCAP flight log for Foxglove and tailsitter plot (docs/logs.md)")
@@ -84,7 +86,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError(refusal)
     ctrl = make_controller(args.controller, path, ctrl_af, args.rate,
                            hold_compensation=not args.no_hold_compensation,
-                           handover=not args.no_handover)
+                           handover=not args.no_handover,
+                           project_gamma=not args.no_gamma_projection)
     if args.csv is not None and not args.csv.parent.exists():
         raise UsageError(f"--csv: folder {args.csv.parent} does not exist")
     recorder = None

@@ -91,6 +91,7 @@ class RunSpec:
     save_every: int = DEFAULT_SAVE_EVERY
     hold_compensation: bool = True
     handover: bool = True
+    project_gamma: bool = True
 
 
 @dataclass
@@ -133,7 +134,8 @@ def run_one(spec: RunSpec) -> RunOutcome:
 def _run_one(spec: RunSpec) -> RunOutcome:
     ref = get_path(spec.path)
     ctrl = make_controller(spec.controller, ref, spec.controller_airframe, spec.control_rate,
-                           hold_compensation=spec.hold_compensation, handover=spec.handover)
+                           hold_compensation=spec.hold_compensation, handover=spec.handover,
+                           project_gamma=spec.project_gamma)
     res = simulate(ref, _Guarded(ctrl), spec.plant_airframe, spec.duration, spec.seed, spec.control_rate,
                    spec.physics_rate, spec.controller_airframe)
     if res.steps:
@@ -162,6 +164,7 @@ def _run_one(spec: RunSpec) -> RunOutcome:
         "physics_rate": spec.physics_rate,
         "hold_compensation": spec.hold_compensation,
         "handover": spec.handover,
+        "project_gamma": spec.project_gamma,
         "saturated_steps": dict(zip(("T1", "T2", "d1", "d2"), res.saturated.tolist())),
         "controller_internals": dict(getattr(ctrl, "internals", {})),  # e.g. CSFL's limit counters
         "wall_s": res.wall_s,
@@ -190,6 +193,7 @@ class Campaign:
     save_every: int = DEFAULT_SAVE_EVERY
     hold_compensation: bool = True  # the registry's feed-forward hold correction
     handover: bool = True  # the DFLs' hand-over between inverses near a singular set
+    project_gamma: bool = True  # the Psi-inverse's thrust-axis acceleration kept on the chain
     pairs: list[tuple[str, str]] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
@@ -213,7 +217,7 @@ class Campaign:
                 out.append(RunSpec(path, ctrl, i, run_seed(self.seed, path, i), duration,
                                    self.control_rate, self.physics_rate, self.plant_airframe,
                                    self.controller_airframe, self.save_every, self.hold_compensation,
-                                   self.handover))
+                                   self.handover, self.project_gamma))
         return out
 
     def check_controllers(self) -> None:
@@ -608,6 +612,7 @@ def run_campaign(
         "save_every": campaign.save_every,
         "hold_compensation": campaign.hold_compensation,
         "handover": campaign.handover,
+        "project_gamma": campaign.project_gamma,
         "plant_airframe": asdict(campaign.plant_airframe),
         "controller_airframe": asdict(campaign.controller_airframe),
         "executor": f"dask {scheduler}" if scheduler else f"local, {jobs} process(es)",

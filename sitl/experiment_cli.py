@@ -66,6 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="apply each law's output as is (no feed-forward hold correction)")
     p.add_argument("--no-handover", action="store_true",
                    help="each DFL flies its own inverse only (no hand-over near its singular set)")
+    p.add_argument("--no-gamma-projection", action="store_true",
+                   help="the Psi-inverse's gamma as the paper's plain integrator (no projection)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_experiment)
@@ -81,7 +83,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         campaign = Campaign(plant_af, ctrl_af, args.paths, args.controllers, args.runs, args.seed,
                             args.duration, args.rate, args.physics_rate, args.save_every,
                             hold_compensation=not args.no_hold_compensation,
-                            handover=not args.no_handover)
+                            handover=not args.no_handover,
+                            project_gamma=not args.no_gamma_projection)
         res = run_campaign(campaign, out, jobs=args.jobs, scheduler=args.scheduler,
                            progress=not args.no_progress, figures=not args.no_figures,
                            log=lambda m: print(f"tailsitter experiment: {m}", file=sys.stderr))

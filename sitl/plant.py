@@ -4,15 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from sitl import kernels
 from sitl.airframe import Airframe
-from sitl.dynamics import (
-    INPUT_NAMES,
-    STATE_NAMES,
-    GimbalLockError,
-    NonFiniteError,
-    check_finite,
-    xi_dot,
-)
+from sitl.dynamics import INPUT_NAMES, STATE_NAMES, NonFiniteError, check_finite, gimbal_lock_error
 from sitl.uncertainty import NO_NOISE, Uncertainty
 
 DEFAULT_PHYSICS_RATE = 1000.0  # Hz
@@ -49,6 +43,7 @@ class Plant:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self._lo = np.array(airframe.input_min)
         self._hi = np.array(airframe.input_max)
+        self._params = kernels.airframe_params(airframe)
         self.saturated = np.zeros(4, dtype=np.int64)  # control intervals clipped, per channel
         self.steps = 0  # physics steps taken
         self.u_applied = np.zeros(4)
@@ -61,32 +56,22 @@ class Plant:
 
     def step(self, u: np.ndarray, dt: float) -> np.ndarray:
         """Hold ``u`` = (T1, T2, delta1, delta2) for ``dt`` seconds; return the new state."""
-        u = np.asarray(u, dtype=float)
+        u = np.ascontiguousarray(u, dtype=float)
         check_finite(u, INPUT_NAMES, "input")
         n = self.substeps(dt)
-        u = u + self.uncertainty.sample_input(self.rng)
-        clipped = np.clip(u, self._lo, self._hi)
-        self.saturated += clipped != u
-        af, h = self.airframe, self.dt
-        xi = self.xi
-        try:
-            for _ in range(n):
-                k1 = xi_dot(xi, clipped, af)
-                k2 = xi_dot(xi + (0.5 * h) * k1, clipped, af)
-                k3 = xi_dot(xi + (0.5 * h) * k2, clipped, af)
-                k4 = xi_dot(xi + h * k3, clipped, af)
-                xi = xi + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        except GimbalLockError:
-            raise
-        except (ValueError, OverflowError):  # math.cos(inf) and friends inside a stage
-            xi = np.full(12, np.nan)
-        if not np.all(np.isfinite(xi)):
+        du = self.uncertainty.sample_input(self.rng)
+        xi, clipped = np.empty(12), np.empty(4)
+        status, phi = kernels.rk4_hold(self.xi, u, du, self._lo, self._hi, self.saturated, n, self.dt,
+                                       self._params, xi, clipped)
+        if status == kernels.GIMBAL_LOCK:
+            raise gimbal_lock_error(phi)
+        if status != kernels.OK:
             raise NonFiniteError(
                 f"plant state became non-finite at t = {self.t + dt:.6f} s; kept the state of "
                 f"t = {self.t:.6f} s"
             )
         self.xi = xi
         self.steps += n
-        self.t = self.t0 + self.steps * h
+        self.t = self.t0 + self.steps * self.dt
         self.u_applied = clipped
         return xi

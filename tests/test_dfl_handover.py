@@ -79,18 +79,20 @@ def test_theta_dfl_crosses_theta_zero_only_with_the_handover(method):
 
 
 def test_rim_proxy_is_reseeded_where_eq21_loses_it():
-    """Acrobatic turn, seed 3551920040 (30 m initial error): the Newton step of eq (21) leaves
-    the region where eq (27) holds; with the re-seed threshold out of reach the flight diverges,
-    with it the proxy is re-seeded a few times and the flight converges."""
+    """Acrobatic turn, seed 3551920040 (30 m initial error), the plain Psi-inverse (no gamma
+    projection, which alone keeps this proxy in range): the Newton step of eq (21) leaves the
+    region where eq (27) holds; with the re-seed threshold out of reach the flight diverges, with
+    it the proxy is re-seeded a few times and the flight converges."""
     ref = get_path("acrobatic-turn")
     seed = 3551920040
-    ctrl = make_controller("psi-dfl-rim", ref, AF, 250)
+    ctrl = make_controller("psi-dfl-rim", ref, AF, 250, project_gamma=False)
     res = simulate(ref, ctrl, AF, ref.duration, seed)
     assert res.diverged is None and _final_error(res) < 1.0
     assert 1 <= ctrl.inner.reseeds <= 20
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(dfl, "RIM_RESEED", float("inf"))
-        lost = simulate(ref, make_controller("psi-dfl-rim", ref, AF, 250), AF, ref.duration, seed)
+        lost = simulate(ref, make_controller("psi-dfl-rim", ref, AF, 250, project_gamma=False), AF,
+                        ref.duration, seed)
     assert lost.diverged is not None or _final_error(lost) > 10.0
 
 

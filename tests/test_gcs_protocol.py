@@ -164,6 +164,9 @@ def test_parameters(gcs):
     assert gcs.set_param("DFL_HANDOVER", 0.0) == 0.0
     assert gcs.set_param("DFL_HANDOVER", 2.0) == 0.0  # outside [0, 1]: refused
     assert gcs.set_param("DFL_HANDOVER", 1.0) == 1.0
+    assert params["DFL_PSI_PROJ"] == 1.0
+    assert gcs.set_param("DFL_PSI_PROJ", 0.0) == 0.0
+    assert gcs.set_param("DFL_PSI_PROJ", 1.0) == 1.0
     assert gcs.set_param("CTRL_TYPE", 99.0) == params["CTRL_TYPE"]  # out of range: refused
     assert gcs.set_param("CTRL_RATE", 100.0) == 250.0
     assert gcs.recv("STATUSTEXT", 1.0) is not None or gcs.statustexts

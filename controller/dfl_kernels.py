@@ -1,0 +1,511 @@
+"""Compiled (numba) numerics of one DFL step (``controller.dfl``): the measured part of the jet w,
+the affine inverse equations, RIM's explicit solve and eq (21), the virtual and flat input, and
+NIM's residual for scipy.
+
+w = (vx, vy, vz, psi, phi, theta, dpsi, dphi, dtheta, x'', y'', z'', x''', y''', z''') as in
+``controller.dfl``. An inverse is described by one index array ``spec`` (``inverse_spec``): into w
+and into the rows (A, B, C, D) of the equations, its explicit unknowns ``expl`` and their rows
+``expl_rows``, the proxy ``lam`` and its rows ``k_rows``, every other entry ``rest`` of w and
+gamma's entries. The kernels called from Python write their
+arrays into arguments the caller allocates (a returned array costs more to hand back than to
+allocate) and return status codes, leaving the messages to ``controller.dfl``; a division by
+zero in the generated equations raises ZeroDivisionError as in Python. The same IEEE operations
+as the numpy code they replace (no fastmath); sums of products may be ordered differently
+(last-digit differences).
+"""
+
+from __future__ import annotations
+
+from math import cos, isinf, isnan, pi, sin, sqrt
+
+import numpy as np
+from numba import njit, types
+
+from controller import _flat_codegen as gen
+from controller import flat_kernels
+from sitl.kernels import GIMBAL_EPS, KL, G, M, euler_accels, xi_dot_into
+from sitl.kernels_build import A1, A2, F8, I1, I8, precompile
+
+OK = 0
+GIMBAL_LOCK = 1  # cos(phi) = 0 in the measured state
+DOMAIN = 4  # an infinite angle in the measured state (math.cos raises there)
+SINGULAR = 2  # a small_inverse block is singular (det returned)
+NOT_FINITE = 3  # the flat input is not finite
+# Statuses >= FLAT are flat_kernels statuses + FLAT: Upsilon is undefined at the jet.
+FLAT = 10
+
+PSI, THETA = 0, 1
+
+
+def inverse_spec(which: int, expl: list[int], expl_rows: list[int], lam: list[int], k_rows: list[int],
+                 rest: list[int], gamma: list[int]) -> np.ndarray:
+    """The index array of an inverse: [which, n, m, expl (n), expl_rows (n), lam (m), k_rows (m),
+    rest (15 - n - m), gamma (2)]."""
+    return np.array([which, len(expl), len(lam), *expl, *expl_rows, *lam, *k_rows, *rest, *gamma],
+                    dtype=np.int64)
+
+
+@njit(cache=True)
+def _parts(spec: np.ndarray):
+    """(which, expl, expl_rows, lam, k_rows, rest, gamma) views of an ``inverse_spec`` array."""
+    n, m = spec[1], spec[2]
+    a = 3
+    expl, expl_rows = spec[a:a + n], spec[a + n:a + 2 * n]
+    lam, k_rows = spec[a + 2 * n:a + 2 * n + m], spec[a + 2 * n + m:a + 2 * n + 2 * m]
+    b = a + 2 * n + 2 * m
+    return spec[0], expl, expl_rows, lam, k_rows, spec[b:b + 15 - n - m], spec[b + 15 - n - m:]
+
+
+@njit(cache=True)
+def measured(xi: np.ndarray, gamma: np.ndarray, gamma_idx: np.ndarray, w: np.ndarray) -> int:
+    """w (15, zeros on entry) = v, angles and angle rates from the state, gamma at ``gamma_idx``."""
+    if isinf(xi[3]) or isinf(xi[4]) or isinf(xi[5]):
+        return DOMAIN
+    if abs(cos(xi[4])) < GIMBAL_EPS:
+        return GIMBAL_LOCK
+    w[0], w[1], w[2] = xi[6], xi[7], xi[8]
+    w[3], w[4], w[5] = xi[3], xi[4], xi[5]
+    cph = cos(xi[4])
+    cth, sth = cos(xi[5]), sin(xi[5])
+    dpsi = (-sth * xi[9] + cth * xi[11]) / cph
+    w[6], w[7], w[8] = dpsi, cth * xi[9] + sth * xi[11], xi[10] - sin(xi[4]) * dpsi
+    for i in range(gamma_idx.shape[0]):
+        w[gamma_idx[i]] = gamma[i]
+    return OK
+
+
+@njit(cache=True)
+def equations(w: np.ndarray, prm: np.ndarray, Gv: np.ndarray, J: np.ndarray) -> None:
+    """Residuals (A, B, C, D) into ``Gv`` (4,) and their Jacobian w.r.t. w into ``J`` (4, 15)."""
+    out = gen.inverse_equations(w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7], w[8], w[9], w[10],
+                                w[11], w[12], w[13], w[14], prm[M], prm[G], prm[KL])
+    for i in range(4):
+        Gv[i] = out[i]
+        for j in range(15):
+            J[i, j] = out[4 + 15 * i + j]
+
+
+@njit(cache=True)
+def block(A: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """A[np.ix_(rows, cols)]."""
+    out = np.empty((rows.shape[0], cols.shape[0]))
+    for i in range(rows.shape[0]):
+        for j in range(cols.shape[0]):
+            out[i, j] = A[rows[i], cols[j]]
+    return out
+
+
+@njit(cache=True)
+def matvec(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    out = np.zeros(A.shape[0])
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            out[i] += A[i, j] * x[j]
+    return out
+
+
+@njit(cache=True)
+def matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    out = np.zeros((A.shape[0], B.shape[1]))
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            for k in range(A.shape[1]):
+                out[i, j] += A[i, k] * B[k, j]
+    return out
+
+
+@njit(cache=True)
+def small_inverse(Mx: np.ndarray) -> tuple[bool, float, np.ndarray]:
+    """(regular, det, inverse) of a 1x1, 2x2 or 3x3 matrix in closed form (as
+    the closed forms of the DFL before its port; det is M[0, 0] for 1x1)."""
+    n = Mx.shape[0]
+    inv = np.zeros((n, n))
+    scale = 0.0
+    for i in range(n):
+        for j in range(n):
+            v = abs(Mx[i, j])
+            if isnan(v) or v > scale:
+                scale = v
+    if n == 1:
+        d = Mx[0, 0]
+        if not abs(d) > 1e-12 * max(scale, 1e-300) or d == 0.0:
+            return False, d, inv
+        inv[0, 0] = 1.0 / d
+        return True, d, inv
+    if n == 2:
+        a, b, c, d = Mx[0, 0], Mx[0, 1], Mx[1, 0], Mx[1, 1]
+        det = a * d - b * c
+        if not abs(det) > 1e-12 * scale * scale:
+            return False, det, inv
+        inv[0, 0], inv[0, 1], inv[1, 0], inv[1, 1] = d / det, -b / det, -c / det, a / det
+        return True, det, inv
+    a, b, c, d, e, f, g, h, i = (Mx[0, 0], Mx[0, 1], Mx[0, 2], Mx[1, 0], Mx[1, 1], Mx[1, 2],
+                                 Mx[2, 0], Mx[2, 1], Mx[2, 2])
+    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A + b * B + c * C
+    if not abs(det) > 1e-12 * scale**3:
+        return False, det, inv
+    inv[0, 0], inv[0, 1], inv[0, 2] = A / det, -(b * i - c * h) / det, (b * f - c * e) / det
+    inv[1, 0], inv[1, 1], inv[1, 2] = B / det, (a * i - c * g) / det, -(a * f - c * d) / det
+    inv[2, 0], inv[2, 1], inv[2, 2] = C / det, -(a * h - b * g) / det, (a * e - b * d) / det
+    return True, det, inv
+
+
+@njit(cache=True)
+def det(Mx: np.ndarray) -> float:
+    """Determinant by LU with partial pivoting (as LAPACK's getrf, to rounding)."""
+    n = Mx.shape[0]
+    A = Mx.copy()
+    out = 1.0
+    for k in range(n):
+        p = k
+        for i in range(k + 1, n):
+            if abs(A[i, k]) > abs(A[p, k]):
+                p = i
+        if A[p, k] == 0.0:
+            return 0.0
+        if p != k:
+            for j in range(n):
+                A[k, j], A[p, j] = A[p, j], A[k, j]
+            out = -out
+        out *= A[k, k]
+        for i in range(k + 1, n):
+            f = A[i, k] / A[k, k]
+            for j in range(k + 1, n):
+                A[i, j] -= f * A[k, j]
+    return out
+
+
+@njit(cache=True)
+def conditioning(J: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> float:
+    """|det| of the block J[rows, cols] with its columns scaled to unit norm (0 if one is 0)."""
+    B = block(J, rows, cols)
+    for j in range(B.shape[1]):
+        s = 0.0
+        for i in range(B.shape[0]):
+            s += B[i, j] * B[i, j]
+        norm = sqrt(s)
+        if not norm > 0:
+            return 0.0
+        for i in range(B.shape[0]):
+            B[i, j] /= norm
+    return abs(det(B))
+
+
+@njit(cache=True)
+def rim_solve(w: np.ndarray, lam: np.ndarray, spec: np.ndarray, prm: np.ndarray, k2: np.ndarray,
+              dk: np.ndarray, J: np.ndarray, Fa_inv: np.ndarray) -> tuple[int, float]:
+    """Eq (18) into w (the proxy at ``lam_idx``, zeta' solved exactly from the explicit rows),
+    filling k'', d k''/d lambda, J at the solution and the inverse of the explicit block:
+    (status, det of the explicit block)."""
+    _, expl, expl_rows, lam_idx, k_rows, _, _ = _parts(spec)
+    for i in range(lam_idx.shape[0]):
+        w[lam_idx[i]] = lam[i]
+    Gv = np.empty(4)
+    equations(w, prm, Gv, J)
+    # The explicit equations are affine in zeta' with a block Fa that does not depend on zeta':
+    # one linear solve is exact.
+    regular, d, inv = small_inverse(block(J, expl_rows, expl))
+    if not regular:
+        return SINGULAR, d
+    Fa_inv[:, :] = inv
+    delta = matvec(Fa_inv, Gv[expl_rows])
+    for i in range(expl.shape[0]):
+        w[expl[i]] += -delta[i]
+    # The Jacobian's state columns do depend on zeta': evaluate them at the solution.
+    equations(w, prm, Gv, J)
+    k2[:] = Gv[k_rows]
+    # d zeta'/d lambda from the explicit equations, then the total d k''/d lambda.
+    dzeta_dlam = matmul(Fa_inv, block(J, expl_rows, lam_idx))
+    dk[:, :] = block(J, k_rows, lam_idx) - matmul(block(J, k_rows, expl), dzeta_dlam)
+    return OK, d
+
+
+@njit(cache=True)
+def input_jet(xi: np.ndarray, w: np.ndarray, ref_p: np.ndarray, ref_psi: np.ndarray, K: np.ndarray,
+              k_psi0: float, k_psi1: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eqs (13)-(14): the jet (p, p', p'', p''', nu) (5 x 3) and (psi, psi', nu_psi) on which
+    Upsilon gives the input (eq 15)."""
+    p = np.empty((5, 3))
+    for j in range(3):
+        p[0, j], p[1, j], p[2, j], p[3, j] = xi[j], w[j], w[9 + j], w[12 + j]
+    for i in range(3):
+        s = 0.0
+        for k in range(4):
+            s += K[i, k] * (p[k, i] - ref_p[k, i])
+        p[4, i] = ref_p[4, i] - s
+    dpsi_err = ((xi[3] - ref_psi[0] + pi) % (2 * pi)) - pi
+    nu_psi = ref_psi[2] - k_psi0 * dpsi_err - k_psi1 * (w[6] - ref_psi[1])
+    return p, np.array([xi[3], w[6], nu_psi])
+
+
+@njit(cache=True)
+def feedback(xi: np.ndarray, w: np.ndarray, ref_p: np.ndarray, ref_psi: np.ndarray, K: np.ndarray,
+             k_psi0: float, k_psi1: float, prm: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
+             u: np.ndarray, nu: np.ndarray) -> int:
+    """Eqs (13)-(15): u (4) = Upsilon on the jet of ``input_jet``, clipped to the limits, and
+    nu (3); a status >= FLAT where Upsilon is undefined there."""
+    p, psi = input_jet(xi, w, ref_p, ref_psi, K, k_psi0, k_psi1)
+    nu[:] = p[4]
+    status = flat_kernels.flat_input(p, psi, prm, u)
+    if status != flat_kernels.OK:
+        return FLAT + status
+    for i in range(4):
+        if isnan(u[i]) or isinf(u[i]):
+            return NOT_FINITE
+    for i in range(4):
+        u[i] = min(max(u[i], u_min[i]), u_max[i])
+    return OK
+
+
+@njit(cache=True)
+def gamma_rate(which: int, gamma: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """gamma' = Gamma nu (eq 22): Psi (x''', y''')' = (nu_x, nu_y); Theta (z'', z''')' = (z''', nu_z)."""
+    if which == PSI:
+        return nu[0:2].copy()
+    return np.array([gamma[1], nu[2]])
+
+
+@njit(cache=True)
+def advance_gamma(which: int, gamma: np.ndarray, nu: np.ndarray, dt: float, out: np.ndarray) -> None:
+    """out = gamma integrated exactly over a hold interval with nu held."""
+    if which == PSI:
+        out[0], out[1] = gamma[0] + dt * nu[0], gamma[1] + dt * nu[1]
+    else:
+        out[0], out[1] = gamma[0] + dt * gamma[1] + 0.5 * dt * dt * nu[2], gamma[1] + dt * nu[2]
+
+
+@njit(cache=True)
+def advance_lambda(xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: np.ndarray, gamma: np.ndarray,
+                   k2: np.ndarray, dk: np.ndarray, J: np.ndarray, Fa_inv: np.ndarray, lam: np.ndarray,
+                   spec: np.ndarray, coef: np.ndarray, prm: np.ndarray,
+                   lam_out: np.ndarray) -> tuple[int, float]:
+    """Eq (21) over one hold interval with the damped inverse of d k''/d lambda, the new lambda
+    into ``lam_out``; ``coef`` = (1 - exp(-alpha dt), dt, damping): (status, det of the damped
+    normal matrix)."""
+    which, expl, expl_rows, _, k_rows, rest, gamma_idx = _parts(spec)
+    newton_factor, dt, damping = coef[0], coef[1], coef[2]
+    xidot = np.empty(12)
+    xi_dot_into(xi, u, prm, xidot)
+    wdot = np.zeros(15)
+    wdot[0], wdot[1], wdot[2] = xidot[6], xidot[7], xidot[8]
+    wdot[3], wdot[4], wdot[5] = w[6], w[7], w[8]
+    wdot[6], wdot[7], wdot[8] = euler_accels(xi[4], xi[5], w[6], w[7], w[8], xi[9], xi[11],
+                                             xidot[9], xidot[10], xidot[11])
+    rate = gamma_rate(which, gamma, nu)
+    for i in range(gamma_idx.shape[0]):
+        wdot[gamma_idx[i]] = rate[i]
+    wrest = wdot[rest]
+    # d/dt of zeta' with lambda held (implicit differentiation of the explicit equations), then
+    # the total d/dt of k'' with lambda held: d_xi k'' xi' + d_gamma k'' gamma'.
+    dzeta = -matvec(Fa_inv, matvec(block(J, expl_rows, rest), wrest))
+    k2_dot = matvec(block(J, k_rows, rest), wrest) + matvec(block(J, k_rows, expl), dzeta)
+    step = newton_factor * k2 + dt * k2_dot
+    # Damped (Levenberg-Marquardt) normal matrix M^T M + mu^2 I of M = d k''/d lambda.
+    n = dk.shape[1]
+    reg = matmul(dk.T.copy(), dk)
+    for i in range(n):
+        reg[i, i] += damping**2
+    regular, d, reg_inv = small_inverse(reg)
+    if not regular:
+        return SINGULAR, d
+    lam_out[:] = lam - matvec(reg_inv, matvec(dk.T.copy(), step))
+    return OK, d
+
+
+@njit(cache=True)
+def nim_residual(x: np.ndarray, w: np.ndarray, idx: np.ndarray, target: np.ndarray,
+                 prm: np.ndarray, r: np.ndarray, Jx: np.ndarray) -> None:
+    """NIM's residual r = Xi(zeta, gamma) - xi in (phi, theta, dphi, dtheta) (theta wrapped to
+    [-pi, pi)) with the unknowns ``x`` at ``idx`` of w, and its Jacobian Jx w.r.t. x."""
+    ww = w.copy()
+    for i in range(idx.shape[0]):
+        ww[idx[i]] = x[i]
+    g = prm[G]
+    sgn = 1.0 if ww[11] + g > 0 else -1.0
+    out = gen.attitude_rates_jacobian(ww[0], ww[1], ww[2], ww[9], ww[10], ww[11], ww[3], prm[M], g,
+                                      prm[KL], sgn, ww[12], ww[13], ww[14], ww[6])
+    for i in range(4):
+        r[i] = out[i] - target[i]
+    r[1] = (r[1] + pi) % (2 * pi) - pi
+    for i in range(4):
+        for j in range(idx.shape[0]):
+            Jx[i, j] = out[4 + 6 * i + idx[j] - 9]
+
+
+@njit(cache=True)
+def solve_small(A: np.ndarray, B: np.ndarray) -> tuple[bool, np.ndarray]:
+    """(regular, X) with A X = B, Gauss-Jordan with partial pivoting (A square, small)."""
+    n = A.shape[0]
+    M = A.copy()
+    X = B.copy()
+    scale = 0.0
+    for i in range(n):
+        for j in range(n):
+            scale = max(scale, abs(M[i, j]))
+    for k in range(n):
+        p = k
+        for i in range(k + 1, n):
+            if abs(M[i, k]) > abs(M[p, k]):
+                p = i
+        if not abs(M[p, k]) > 1e-13 * scale:
+            return False, X
+        if p != k:
+            for j in range(n):
+                M[k, j], M[p, j] = M[p, j], M[k, j]
+            for j in range(X.shape[1]):
+                X[k, j], X[p, j] = X[p, j], X[k, j]
+        for i in range(n):
+            if i != k:
+                f = M[i, k] / M[k, k]
+                for j in range(k, n):
+                    M[i, j] -= f * M[k, j]
+                for j in range(X.shape[1]):
+                    X[i, j] -= f * X[k, j]
+    for k in range(n):
+        for j in range(X.shape[1]):
+            X[k, j] /= M[k, k]
+    return True, X
+
+
+@njit(cache=True)
+def _rank1_pinv(S: np.ndarray) -> np.ndarray:
+    """Pseudo-inverse of a rank-1 matrix: S^T / ||S||_F^2 (0 for S = 0)."""
+    s = 0.0
+    for i in range(S.shape[0]):
+        for j in range(S.shape[1]):
+            s += S[i, j] * S[i, j]
+    out = S.T.copy()
+    if s > 0:
+        out /= s
+    return out
+
+
+@njit(cache=True)
+def _explicit_p2(w: np.ndarray, spec: np.ndarray, prm: np.ndarray, Gv: np.ndarray, J: np.ndarray,
+                 exact: bool) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray]:
+    """Psi-inverse at w (p'' entries 0; gamma and, for RIM, the proxy in place): (regular, p'',
+    S = d p''/d gamma, Fa_inv). ``exact``: by the 4 x 4 solve of (A, B, C, D); else RIM's map (A,
+    B, C at the proxy), whose explicit block's inverse is returned."""
+    _, expl, expl_rows, lam_idx, _, _, gamma_idx = _parts(spec)
+    equations(w, prm, Gv, J)
+    if exact:
+        unknown = np.empty(expl.shape[0] + lam_idx.shape[0], dtype=np.int64)
+        unknown[:expl.shape[0]] = expl
+        unknown[expl.shape[0]:] = lam_idx
+        rows = np.arange(4)
+        rhs = np.empty((4, 3))
+        rhs[:, 0] = Gv
+        rhs[:, 1:3] = block(J, rows, gamma_idx)
+        regular, X = solve_small(block(J, rows, unknown), rhs)
+        return regular, -X[0:3, 0].copy(), -X[0:3, 1:3].copy(), np.empty((0, 0))
+    regular, _, Fa_inv = small_inverse(block(J, expl_rows, expl))
+    if not regular:
+        return False, np.zeros(3), np.zeros((3, 2)), Fa_inv
+    p2 = -matvec(Fa_inv, Gv[expl_rows])
+    S = -matmul(Fa_inv, block(J, expl_rows, gamma_idx))
+    return True, p2, S, Fa_inv
+
+
+@njit(cache=True)
+def project_gamma(w: np.ndarray, spec: np.ndarray, prm: np.ndarray, p2_chain: np.ndarray,
+                  exact: bool, gamma: np.ndarray) -> tuple[int, float]:
+    """The gamma projection of the Psi-inverse (controller.dfl.DFL._project_gamma) into
+    ``gamma``: the smallest change of gamma that puts the inverse's p'' at the point of the
+    measured-attitude line nearest to the chain's ``p2_chain``. d p''/d gamma has rank 1 (eqs A,
+    B hold no gamma), so the change is its pseudo-inverse step. (status, max |change|)."""
+    _, _, _, _, _, _, gamma_idx = _parts(spec)
+    Gv, J = np.empty(4), np.empty((4, 15))
+    regular, p2, S, _ = _explicit_p2(w, spec, prm, Gv, J, exact)
+    if not regular:
+        return SINGULAR, 0.0
+    d = matvec(_rank1_pinv(S), p2_chain - p2)
+    change = 0.0
+    for i in range(gamma_idx.shape[0]):
+        gamma[i] += d[i]
+        change = max(change, abs(d[i]))
+    return OK, change
+
+
+@njit(cache=True)
+def _projected_residual(w: np.ndarray, spec: np.ndarray,
+                        prm: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray]:
+    """RIM with the gamma projection: k'' at w (state, p'' = the chain's, gamma, proxy) after
+    projecting gamma through RIM's map, and its total derivative in lambda: (regular, k'', dk)."""
+    _, expl, expl_rows, lam_idx, k_rows, _, gamma_idx = _parts(spec)
+    p2 = w[9:12].copy()
+    w[9:12] = 0.0
+    Gv, J = np.empty(4), np.empty((4, 15))
+    regular, p2_map, S, Fa_inv = _explicit_p2(w, spec, prm, Gv, J, False)
+    if not regular:
+        return False, np.zeros(k_rows.shape[0]), np.zeros((k_rows.shape[0], lam_idx.shape[0]))
+    S_pinv = _rank1_pinv(S)
+    d = matvec(S_pinv, p2 - p2_map)
+    for i in range(gamma_idx.shape[0]):
+        w[gamma_idx[i]] += d[i]
+    w[9:12] = p2
+    equations(w, prm, Gv, J)
+    dgamma_dlam = matmul(S_pinv, matmul(Fa_inv, block(J, expl_rows, lam_idx)))
+    dk = block(J, k_rows, lam_idx) + matmul(block(J, k_rows, gamma_idx), dgamma_dlam)
+    return True, Gv[k_rows].copy(), dk
+
+
+@njit(cache=True)
+def advance_lambda_projected(xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: np.ndarray,
+                             gamma: np.ndarray, k2: np.ndarray, lam: np.ndarray, spec: np.ndarray,
+                             coef: np.ndarray, prm: np.ndarray, lam_out: np.ndarray) -> tuple[int, float]:
+    """Eq (21) for the Psi-inverse with the gamma projection: k'' predicted one hold interval
+    ahead with the proxy held (state by its model rate, p'' by the chain, gamma by nu, then the
+    projection), the damped Newton step on the total d k''/d lambda so that k'' decays by
+    exp(-alpha dt) per step; the new proxy into ``lam_out``: (status, det)."""
+    which, _, _, lam_idx, _, _, gamma_idx = _parts(spec)
+    newton_factor, dt, damping = coef[0], coef[1], coef[2]
+    xidot = np.empty(12)
+    xi_dot_into(xi, u, prm, xidot)
+    w1 = w.copy()
+    w1[0] += dt * xidot[6]
+    w1[1] += dt * xidot[7]
+    w1[2] += dt * xidot[8]
+    w1[3] += dt * w[6]
+    w1[4] += dt * w[7]
+    w1[5] += dt * w[8]
+    a = euler_accels(xi[4], xi[5], w[6], w[7], w[8], xi[9], xi[11], xidot[9], xidot[10], xidot[11])
+    w1[6] += dt * a[0]
+    w1[7] += dt * a[1]
+    w1[8] += dt * a[2]
+    for i in range(3):
+        w1[9 + i] = w[9 + i] + dt * w[12 + i] + 0.5 * dt * dt * nu[i]
+    g1 = np.empty(2)
+    advance_gamma(which, gamma, nu, dt, g1)
+    for i in range(gamma_idx.shape[0]):
+        w1[gamma_idx[i]] = g1[i]
+    for i in range(lam_idx.shape[0]):
+        w1[lam_idx[i]] = lam[i]
+    regular, k2_next, dk = _projected_residual(w1, spec, prm)
+    if not regular:
+        return SINGULAR, 0.0
+    step = k2_next - (1.0 - newton_factor) * k2
+    n = dk.shape[1]
+    reg = matmul(dk.T.copy(), dk)
+    for i in range(n):
+        reg[i, i] += damping**2
+    regular, d, reg_inv = small_inverse(reg)
+    if not regular:
+        return SINGULAR, d
+    lam_out[:] = lam - matvec(reg_inv, matvec(dk.T.copy(), step))
+    return OK, d
+
+
+precompile([
+    (measured, (A1, A1, I1, A1)),
+    (equations, (A1, A1, A1, A2)),
+    (conditioning, (A2, I1, I1)),
+    (rim_solve, (A1, A1, I1, A1, A1, A2, A2, A2)),
+    (input_jet, (A1, A1, A2, A1, A2, F8, F8)),
+    (feedback, (A1, A1, A2, A1, A2, F8, F8, A1, A1, A1, A1, A1)),
+    (advance_gamma, (I8, A1, A1, F8, A1)),
+    (advance_lambda, (A1, A1, A1, A1, A1, A1, A2, A2, A2, A1, I1, A1, A1, A1)),
+    (nim_residual, (A1, A1, I1, A1, A1, A1, A2)),
+    (project_gamma, (A1, I1, A1, A1, types.boolean, A1)),
+    (advance_lambda_projected, (A1, A1, A1, A1, A1, A1, A1, I1, A1, A1, A1)),
+])

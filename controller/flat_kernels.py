@@ -1,0 +1,145 @@
+"""Compiled (numba) kernels of the flat maps, eqs (5)-(10): Xi[sigma], Upsilon[sigma] and the attitude
+jet, on sigma given as the arrays ``p`` (5 x 3) and ``psi`` (3,) of ``FlatOutput``.
+
+Same IEEE operations as the plain-Python formulas (no fastmath). Where a map is undefined a kernel
+returns a status code (``controller.flat`` raises ``SingularFlatMapError`` with the details); a
+division by zero inside the generated eqs (7)-(8) raises ZeroDivisionError as in Python.
+"""
+
+from __future__ import annotations
+
+from math import cos, isinf, isnan, sin, sqrt
+
+import numpy as np
+from numba import njit
+
+from controller import _flat_codegen as gen
+from sitl.kernels import IXX, IYY, IZZ, K1, K2, K3, KD, KL, G, L, M, all_finite, body_rate_jet
+from sitl.kernels_build import A1, A2, precompile
+
+# Below these magnitudes a map is treated as undefined (units: N for forces, m^2/s^2 for v_x |v|).
+FORCE_EPS = 1e-9
+AIRFLOW_EPS = 1e-9
+SPEED_EPS = 1e-9
+
+# Status codes.
+OK = 0
+FORCE = 1  # f'_z = 0 (eq 7)
+SPEED = 2  # |v| = 0 (eq 8 rates)
+THETA = 3  # theta not finite (eq 8)
+AIRFLOW = 4  # v'''_x |v| = 0 (eq 9)
+OVERFLOW = 5  # finite sigma, non-finite result (where Python's float ** raises OverflowError)
+
+
+@njit(cache=True)
+def _sign_fz(az: float, prm: np.ndarray) -> float:
+    """sign(f'_z), 0 where |f'_z| < FORCE_EPS."""
+    fz = prm[M] * (az + prm[G])
+    if abs(fz) < FORCE_EPS:
+        return 0.0
+    return 1.0 if fz > 0 else -1.0
+
+
+@njit(cache=True)
+def _still(vx: float, vy: float, vz: float) -> bool:
+    return vx * vx + vy * vy + vz * vz < SPEED_EPS**2
+
+
+@njit(cache=True)
+def _checked(p: np.ndarray, psi: np.ndarray, out: np.ndarray) -> int:
+    """OK, or OVERFLOW where a finite sigma gave a non-finite result."""
+    if all_finite(out) or not (all_finite(p) and all_finite(psi)):
+        return OK
+    return OVERFLOW
+
+
+@njit(cache=True)
+def attitude_jet(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray) -> int:
+    """out (3 x 3) = rows q = (psi, phi, theta), dq, ddq from sigma up to p'''' and psi''."""
+    vx, vy, vz = p[1, 0], p[1, 1], p[1, 2]
+    ax, ay, az = p[2, 0], p[2, 1], p[2, 2]
+    sgn = _sign_fz(az, prm)
+    if sgn == 0.0:
+        return FORCE
+    if _still(vx, vy, vz):
+        return SPEED
+    phi, theta, dphi, dtheta, ddphi, ddtheta = gen.attitude_accels(
+        vx, vy, vz, ax, ay, az, psi[0], prm[M], prm[G], prm[KL], sgn, p[3, 0], p[3, 1], p[3, 2],
+        psi[1], p[4, 0], p[4, 1], p[4, 2], psi[2]
+    )
+    if isnan(theta) or isinf(theta):
+        return THETA
+    out[0, 0], out[0, 1], out[0, 2] = psi[0], phi, theta
+    out[1, 0], out[1, 1], out[1, 2] = psi[1], dphi, dtheta
+    out[2, 0], out[2, 1], out[2, 2] = psi[2], ddphi, ddtheta
+    return _checked(p, psi, out)
+
+
+@njit(cache=True)
+def flat_state(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray) -> int:
+    """out (12,) = Xi[sigma] (eq 10) from p..p''' and psi, psi'."""
+    vx, vy, vz = p[1, 0], p[1, 1], p[1, 2]
+    ax, ay, az = p[2, 0], p[2, 1], p[2, 2]
+    sgn = _sign_fz(az, prm)
+    if sgn == 0.0:
+        return FORCE
+    if _still(vx, vy, vz):
+        return SPEED
+    dpsi = psi[1]
+    phi, theta, dphi, dtheta = gen.attitude_rates(
+        vx, vy, vz, ax, ay, az, psi[0], prm[M], prm[G], prm[KL], sgn, p[3, 0], p[3, 1], p[3, 2], dpsi
+    )
+    if isnan(theta) or isinf(theta):
+        return THETA
+    cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)
+    out[0], out[1], out[2] = p[0, 0], p[0, 1], p[0, 2]
+    out[3], out[4], out[5] = psi[0], phi, theta
+    out[6], out[7], out[8] = vx, vy, vz
+    out[9] = -sth * cph * dpsi + cth * dphi  # eq (1)
+    out[10] = sph * dpsi + dtheta
+    out[11] = cth * cph * dpsi + sth * dphi
+    return _checked(p, psi, out)
+
+
+@njit(cache=True)
+def flat_input(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray) -> int:
+    """out (4,) = Upsilon[sigma] (eqs 8b, 9) from p'..p'''' and psi..psi''; on AIRFLOW, out[0] is
+    v'''_x |v|."""
+    jet = np.empty((3, 3))
+    status = attitude_jet(p, psi, prm, jet)
+    if status != OK:
+        return status
+    phi, theta = jet[0, 1], jet[0, 2]
+    cps, sps, cph, sph, cth, sth = cos(psi[0]), sin(psi[0]), cos(phi), sin(phi), cos(theta), sin(theta)
+    # Body rate, eq (1), and its time derivative.
+    wx, wy, wz, dwx, dwy, dwz = body_rate_jet(phi, theta, jet[1, 0], jet[1, 1], jet[1, 2],
+                                              jet[2, 0], jet[2, 1], jet[2, 2])
+    # Torque from eq (2).
+    Ixx, Iyy, Izz = prm[IXX], prm[IYY], prm[IZZ]
+    tx = Ixx * dwx + (Izz - Iyy) * wy * wz
+    ty = Iyy * dwy + (Ixx - Izz) * wz * wx
+    tz = Izz * dwz + (Iyy - Ixx) * wx * wy
+    # Body-frame force and velocity: first column of R (eq 8b: T = f'''_x + k_D v'''_x |v|).
+    vx, vy, vz = p[1, 0], p[1, 1], p[1, 2]
+    ax, ay, az = p[2, 0], p[2, 1], p[2, 2]
+    r1x, r1y, r1z = cps * cth - sps * sph * sth, sps * cth + cps * sph * sth, -cph * sth
+    V = sqrt(vx * vx + vy * vy + vz * vz)
+    bx = r1x * vx + r1y * vy + r1z * vz
+    T = prm[M] * (r1x * ax + r1y * ay + r1z * (az + prm[G])) + prm[KD] * bx * V
+    q = bx * V
+    if abs(q) < AIRFLOW_EPS:
+        out[0] = q
+        return AIRFLOW
+    # Eq (9).
+    dT = (prm[K3] / prm[K1] * tx - tz) / (2.0 * prm[L])
+    d1 = (ty / prm[K2] - tx / prm[K1]) / (2.0 * q)
+    d2 = (tx / prm[K1] + ty / prm[K2]) / (2.0 * q)
+    out[0], out[1], out[2], out[3] = 0.5 * T + dT, 0.5 * T - dT, d1, d2
+    return _checked(p, psi, out)
+
+
+precompile([
+    (attitude_jet, (A2, A1, A1, A2)),
+    (flat_state, (A2, A1, A1, A1)),
+    (flat_input, (A2, A1, A1, A1)),
+])

@@ -1,0 +1,130 @@
+"""Compile the numba kernels once per machine, and one process at a time.
+
+Every kernel is compiled for its signature when its module is imported (``precompile``), from
+numba's on-disk cache (``cache=True``: ``__pycache__/*.nbi, *.nbc`` beside the module) when it
+is current, else compiled and saved there. A file lock serialises this across processes: of
+several processes started together on a cold cache (the test suite, ``tailsitter launch``, the
+campaign's workers) one compiles while the others wait and then load its result, instead of
+every one compiling the same code at once. Without ``fcntl`` (Windows) there is no lock: numba's
+cache writes are atomic, concurrent compiles only cost time.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+from numba import types
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not on POSIX
+    fcntl = None
+
+# Argument types of the kernels' signatures.
+F8 = types.float64
+I8 = types.int64
+A1 = types.float64[::1]  # C-contiguous 1-d float array
+A2 = types.float64[:, ::1]  # C-contiguous 2-d float array
+I1 = types.int64[::1]
+
+LOCK_NAME = "tailsitter-sitl-numba.lock"
+LOCK_TIMEOUT = 300.0  # s
+
+
+def lock_path() -> Path:
+    """The lock file: in NUMBA_CACHE_DIR when set, else in this package's ``__pycache__``."""
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    return (Path(env) if env else Path(__file__).resolve().parent / "__pycache__") / LOCK_NAME
+
+
+def _open_lock() -> int | None:
+    fallback = Path(tempfile.gettempdir()) / f"{getattr(os, 'getuid', lambda: 0)()}-{LOCK_NAME}"
+    for path in (lock_path(), fallback):
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            return os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError:
+            continue
+    return None
+
+
+_held = threading.local()  # .depth: nesting of _compile_lock in this thread
+_threads = threading.Lock()
+
+
+@contextmanager
+def _compile_lock() -> Iterator[None]:
+    """Exclusive across processes (flock) and threads; re-entrant within a thread."""
+    if getattr(_held, "depth", 0):
+        _held.depth += 1
+        try:
+            yield
+        finally:
+            _held.depth -= 1
+        return
+    with _threads:
+        fd = _open_lock() if fcntl is not None else None
+        deadline = time.monotonic() + LOCK_TIMEOUT
+        while fd is not None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:  # a stuck holder: compile unlocked
+                    os.close(fd)
+                    fd = None
+                else:
+                    time.sleep(0.02)
+            except OSError:  # a file system without locks
+                os.close(fd)
+                fd = None
+        _held.depth = 1
+        try:
+            yield
+        finally:
+            _held.depth = 0
+            if fd is not None:
+                os.close(fd)  # releases the lock
+
+
+def precompile(kernels: Sequence[tuple[object, tuple]]) -> None:
+    """Compile (or load from the cache) each (numba dispatcher, argument types) pair."""
+    with _compile_lock():
+        for dispatcher, args in kernels:
+            dispatcher.compile(args)
+
+
+# The modules whose import compiles every kernel a plant or controller process needs.
+KERNEL_MODULES = ("sitl.plant", "controller.flat", "controller.dfl")
+
+
+def warm(log: Callable[[str], None] | None = None) -> float:
+    """Import (and so compile, or load from the cache) every kernel in this process before child
+    processes start: a cold compile takes about 30 s, longer than a ground station waits for a
+    heartbeat. Says so through ``log`` when the cache is cold; returns the wall time, s."""
+    import importlib
+    import sys
+
+    start = time.monotonic()
+    if log is not None and not all(m in sys.modules for m in KERNEL_MODULES) and not _cache_warm():
+        log("compiling the numba kernels into their cache (first run only, about 30 s)")
+    for name in KERNEL_MODULES:
+        importlib.import_module(name)
+    return time.monotonic() - start
+
+
+def _cache_warm() -> bool:
+    """Whether numba's cache holds index files for the kernel modules (a cheap guess)."""
+    root = Path(__file__).resolve().parents[1]
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    for pkg, stem in (("sitl", "kernels"), ("controller", "dfl_kernels"), ("controller", "flat_kernels")):
+        folder = Path(env) if env else root / pkg / "__pycache__"
+        if not any(folder.glob(f"{stem}.*.nbi")):
+            return False
+    return True

@@ -1,0 +1,195 @@
+"""The numba kernels against plain-Python references, their error statuses, and cold compiles in
+parallel processes."""
+
+import os
+import subprocess
+import sys
+from math import cos, sin, sqrt
+
+import numpy as np
+import pytest
+
+from controller import _flat_codegen as gen
+from controller.flat import FlatOutput, attitude_jet, flat_input, flat_state
+from missions.paths import PATH_NAMES, get_path
+from sitl import kernels
+from sitl.airframe import load_airframe
+from sitl.dynamics import GimbalLockError, euler_accels, euler_rates, xi_dot
+from sitl.plant import Plant
+from sitl.uncertainty import PAPER_EQ28, streams
+
+AF = load_airframe()
+RNG = np.random.default_rng(2024)
+RTOL = 1e-12
+
+
+def _random_sigma(rng: np.random.Generator) -> FlatOutput:
+    p = np.vstack([rng.normal(0, 50, 3), rng.normal(0, 10, 3), rng.normal(0, 5, (3, 3))])
+    return FlatOutput(p, np.array([rng.uniform(-4, 4), rng.normal(), rng.normal()]))
+
+
+def _sigmas() -> list[FlatOutput]:
+    out = [_random_sigma(RNG) for _ in range(300)]
+    for name in PATH_NAMES:
+        out += [get_path(name).sigma(t) for t in np.linspace(0.0, 10.0, 51)]
+    return out
+
+
+def _close(a, b, rtol=RTOL) -> None:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * max(1.0, float(np.abs(b).max())))
+
+
+@pytest.mark.parametrize("name", ["attitude", "attitude_rates", "attitude_accels",
+                                  "attitude_rates_jacobian", "inverse_equations"])
+def test_generated_functions_match_their_python_bodies(name):
+    fn = getattr(gen, name)
+    nargs = fn.py_func.__code__.co_argcount
+    for _ in range(300):
+        args = list(RNG.normal(0, 3, nargs))
+        if name == "inverse_equations":
+            args[-3:] = [AF.m, AF.g, AF.kL]
+        else:
+            args[7:11] = [AF.m, AF.g, AF.kL, 1.0 if args[5] + AF.g > 0 else -1.0]
+        _close(fn(*args), fn.py_func(*args))
+
+
+def _flat_input_reference(s: FlatOutput) -> np.ndarray:
+    """Upsilon[sigma] in plain Python (eqs 8b, 9), from the generated eqs (7)-(8)."""
+    (vx, vy, vz), (ax, ay, az), (jx, jy, jz), (sx, sy, sz) = (s.p[k].tolist() for k in range(1, 5))
+    psi, dpsi, ddpsi = s.psi.tolist()
+    sgn = 1.0 if az + AF.g > 0 else -1.0
+    phi, theta, dphi, dtheta, ddphi, ddtheta = gen.attitude_accels.py_func(
+        vx, vy, vz, ax, ay, az, psi, AF.m, AF.g, AF.kL, sgn, jx, jy, jz, dpsi, sx, sy, sz, ddpsi)
+    wx, wy, wz, dwx, dwy, dwz = kernels.body_rate_jet.py_func(phi, theta, dpsi, dphi, dtheta,
+                                                              ddpsi, ddphi, ddtheta)
+    tx = AF.Ixx * dwx + (AF.Izz - AF.Iyy) * wy * wz
+    ty = AF.Iyy * dwy + (AF.Ixx - AF.Izz) * wz * wx
+    tz = AF.Izz * dwz + (AF.Iyy - AF.Ixx) * wx * wy
+    cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
+    r1 = (cps * cth - sps * sph * sth, sps * cth + cps * sph * sth, -cph * sth)
+    V = sqrt(vx * vx + vy * vy + vz * vz)
+    q = (r1[0] * vx + r1[1] * vy + r1[2] * vz) * V
+    T = AF.m * (r1[0] * ax + r1[1] * ay + r1[2] * (az + AF.g)) + AF.kD * q
+    dT = (AF.k3 / AF.k1 * tx - tz) / (2.0 * AF.l)
+    return np.array([0.5 * T + dT, 0.5 * T - dT, (ty / AF.k2 - tx / AF.k1) / (2.0 * q),
+                     (tx / AF.k1 + ty / AF.k2) / (2.0 * q)])
+
+
+def test_flat_maps_match_plain_python():
+    for s in _sigmas():
+        _close(flat_input(s, AF), _flat_input_reference(s), rtol=1e-10)
+        jet = attitude_jet(s, AF)
+        (vx, vy, vz), (ax, ay, az), (jx, jy, jz) = (s.p[k].tolist() for k in range(1, 4))
+        sgn = 1.0 if az + AF.g > 0 else -1.0
+        ref = gen.attitude_rates.py_func(vx, vy, vz, ax, ay, az, float(s.psi[0]), AF.m, AF.g, AF.kL,
+                                         sgn, jx, jy, jz, float(s.psi[1]))
+        _close([jet.q[1], jet.q[2], jet.dq[1], jet.dq[2]], ref)
+        xi = flat_state(s, AF)
+        _close(xi[3:6], jet.q)
+        _close(xi[9:12], kernels.body_rate_jet.py_func(*jet.q[1:], *jet.dq, 0.0, 0.0, 0.0)[:3])
+
+
+def _random_state(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    xi = np.concatenate([rng.normal(0, 50, 3), rng.uniform(-1.5, 1.5, 3), rng.normal(0, 10, 3),
+                         rng.normal(0, 2, 3)])
+    return xi, np.concatenate([rng.normal(3, 2, 2), rng.normal(0, 0.2, 2)])
+
+
+def test_model_kernels_match_plain_python():
+    prm = kernels.airframe_params(AF)
+    for _ in range(500):
+        xi, u = _random_state(RNG)
+        ref = np.empty(12)
+        assert kernels.xi_dot_into.py_func(xi, u, prm, ref) == kernels.OK
+        _close(xi_dot(xi, u, AF), ref, rtol=1e-14)
+        rates = euler_rates(xi[4], xi[5], xi[9:12])
+        _close(rates, kernels.euler_rates.py_func(xi[4], xi[5], *xi[9:12]), rtol=1e-14)
+        _close(euler_accels(xi[4], xi[5], rates, xi[9:12], ref[9:12]),
+               kernels.euler_accels.py_func(xi[4], xi[5], *rates, xi[9], xi[11], *ref[9:12]), rtol=1e-14)
+
+
+def test_plant_hold_matches_plain_python_rk4():
+    """The compiled hold against numpy RK4 on the Python xi_dot, with noise, clipping and counts."""
+    path = get_path("ascending-turn")
+    xi0 = flat_state(path.sigma(0.0), AF)
+    plant = Plant(AF, xi0, 1000.0, PAPER_EQ28, streams(3)[1])
+    rng = streams(3)[1]
+    prm, h, xi, sat = kernels.airframe_params(AF), 1e-3, xi0.copy(), np.zeros(4, dtype=np.int64)
+    lo, hi = np.array(AF.input_min), np.array(AF.input_max)
+
+    def f(x, u):
+        out = np.empty(12)
+        assert kernels.xi_dot_into.py_func(x, u, prm, out) == kernels.OK
+        return out
+
+    for k in range(300):
+        u = flat_input(path.sigma(k * 0.004), AF) + np.array([0.0, 0.0, 0.8 * sin(k / 20.0), 0.0])
+        got = plant.step(u, 0.004)
+        v = u + PAPER_EQ28.sample_input(rng)
+        c = np.clip(v, lo, hi)
+        sat += c != v
+        for _ in range(4):
+            k1 = f(xi, c)
+            k2 = f(xi + (0.5 * h) * k1, c)
+            k3 = f(xi + (0.5 * h) * k2, c)
+            k4 = f(xi + h * k3, c)
+            xi = xi + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        _close(got, xi, rtol=1e-13)
+        np.testing.assert_array_equal(plant.u_applied, c)
+    np.testing.assert_array_equal(plant.saturated, sat)
+    assert sat[2] > 0  # the elevon limit was met
+
+
+def test_kernel_statuses_become_the_python_errors():
+    xi = np.array([0, 0, 0, 0, np.pi / 2, 0, 1, 1, 1, 1, 1, 1.0])
+    with pytest.raises(GimbalLockError, match="cos\\(phi\\)"):
+        xi_dot(xi, np.ones(4), AF)
+    with pytest.raises(GimbalLockError, match="cos\\(phi\\)"):
+        euler_rates(np.pi / 2, 0.0, np.ones(3))
+    xi[4] = np.inf
+    with pytest.raises(ValueError, match="math domain"):
+        xi_dot(xi, np.ones(4), AF)
+    with pytest.raises(ValueError, match="12 states"):
+        xi_dot(np.zeros(11), np.ones(4), AF)
+    p = np.ones((5, 3))
+    p[1, 0] = 1e200  # finite sigma, a square that overflows: Python's ** raised OverflowError
+    for fn in (flat_state, flat_input, attitude_jet):
+        with pytest.raises(OverflowError):
+            fn(FlatOutput(p, np.zeros(3)), AF)
+    with pytest.raises(ValueError, match="shape"):
+        flat_state(FlatOutput(np.ones((4, 3)), np.zeros(3)), AF)
+
+
+def test_non_contiguous_and_integer_inputs_work():
+    s = get_path("acrobatic-turn").sigma(2.0)
+    wide = np.zeros((5, 6))
+    wide[:, ::2] = s.p
+    _close(flat_input(FlatOutput(wide[:, ::2], s.psi), AF), flat_input(s, AF), rtol=0)
+    xi = flat_state(s, AF)
+    u = flat_input(s, AF)
+    _close(xi_dot(np.repeat(xi, 2)[::2], u, AF), xi_dot(xi, u, AF), rtol=0)
+    assert np.all(np.isfinite(xi_dot(xi, np.array([3, 3, 0, 0]), AF)))
+
+
+_CHILD = """
+import numpy as np
+from missions.paths import get_path
+from sitl.airframe import load_airframe
+from controller.flat import flat_input, flat_state
+from sitl.plant import Plant
+af = load_airframe(); s = get_path("ascending-turn").sigma(1.0)
+plant = Plant(af, flat_state(s, af))
+print(repr(plant.step(flat_input(s, af), 0.004).tolist()))
+"""
+
+
+def test_cold_cache_compiles_in_parallel_processes(tmp_path):
+    """Several processes on an empty numba cache at once: all work and agree to the bit."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    procs = [subprocess.Popen([sys.executable, "-c", _CHILD], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [e for _, e in outs]
+    assert len({o for o, _ in outs}) == 1
+    assert any((tmp_path / "cache").rglob("*.nbc"))

@@ -301,7 +301,14 @@ def advance_lambda(xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: np.ndarray,
     dzeta = -matvec(Fa_inv, matvec(block(J, expl_rows, rest), wrest))
     k2_dot = matvec(block(J, k_rows, rest), wrest) + matvec(block(J, k_rows, expl), dzeta)
     step = newton_factor * k2 + dt * k2_dot
-    # Damped (Levenberg-Marquardt) normal matrix M^T M + mu^2 I of M = d k''/d lambda.
+    return _damped_step(lam, dk, step, damping, lam_out)
+
+
+@njit(cache=True)
+def _damped_step(lam: np.ndarray, dk: np.ndarray, step: np.ndarray, damping: float,
+                 lam_out: np.ndarray) -> tuple[int, float]:
+    """lam_out = lam - (M^T M + mu^2 I)^-1 M^T step, the damped (Levenberg-Marquardt) Newton step
+    with M = d k''/d lambda: (status, det of the damped normal matrix)."""
     n = dk.shape[1]
     reg = matmul(dk.T.copy(), dk)
     for i in range(n):
@@ -485,15 +492,7 @@ def advance_lambda_projected(xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: n
     if not regular:
         return SINGULAR, 0.0
     step = k2_next - (1.0 - newton_factor) * k2
-    n = dk.shape[1]
-    reg = matmul(dk.T.copy(), dk)
-    for i in range(n):
-        reg[i, i] += damping**2
-    regular, d, reg_inv = small_inverse(reg)
-    if not regular:
-        return SINGULAR, d
-    lam_out[:] = lam - matvec(reg_inv, matvec(dk.T.copy(), step))
-    return OK, d
+    return _damped_step(lam, dk, step, damping, lam_out)
 
 
 precompile([

@@ -343,7 +343,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
             raise UsageError(f"cannot listen on the API port {api.host}:{api.port} for the scripted "
                              f"flight ({exc}); is a ground station on it? pick another --api-url") from None
     # The numba kernels compile here, once, not in the two processes (which would each wait for
-    # the other's compile and miss the heartbeat wait): docs/launcher.md.
+    # the other's compile and miss the heartbeat wait): docs/performance.md.
     warm(lambda m: print(f"tailsitter launch: {m}", file=sys.stderr, flush=True))
     procs: dict[str, subprocess.Popen] = {}
     status, code = "ok", 0

@@ -612,7 +612,7 @@ def check(res: Result, bounds: Bounds) -> Result:
 def run(cases: list[Case], settings: Settings, jobs: int = 1,
         on_result: Callable[[Result], None] | None = None) -> list[Result]:
     """Fly every case (``jobs`` at a time); results in the order of ``cases``."""
-    # The numba kernels compile here, once, not in the first flight's processes (docs/launcher.md).
+    # The numba kernels compile here, once, not in the first flight's processes (docs/performance.md).
     warm(lambda m: print(f"tailsitter regress: {m}", file=sys.stderr, flush=True))
     lock = threading.Lock()
 

@@ -11,6 +11,7 @@ cache writes are atomic, concurrent compiles only cost time.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 import threading
@@ -96,8 +97,59 @@ def _compile_lock() -> Iterator[None]:
 def precompile(kernels: Sequence[tuple[object, tuple]]) -> None:
     """Compile (or load from the cache) each (numba dispatcher, argument types) pair."""
     with _compile_lock():
+        _drop_stale_caches()
         for dispatcher, args in kernels:
             dispatcher.compile(args)
+
+
+# Every source file compiled into a kernel. numba's cache checks only the file of the function
+# it caches, not the kernels it calls (inlined from other files): after any of these changes, the
+# caches of all of them are dropped and rebuilt.
+KERNEL_SOURCES = ("controller/_flat_codegen.py", "controller/flat_kernels.py", "controller/kernels.py",
+                  "controller/dfl_kernels.py", "sitl/kernels.py", "sitl/kernels_build.py")
+_checked = False
+
+
+def _sources_digest(root: Path) -> str:
+    h = hashlib.sha256()
+    for rel in KERNEL_SOURCES:
+        h.update(rel.encode() + b"\0" + (root / rel).read_bytes())
+    return h.hexdigest()
+
+
+def _drop_stale_caches() -> None:
+    """Once per process, under the lock: delete the kernels' numba caches if any kernel source
+    changed since they were written (a digest of KERNEL_SOURCES kept beside the lock file)."""
+    global _checked
+    if _checked:
+        return
+    _checked = True
+    root = Path(__file__).resolve().parents[1]
+    try:
+        digest = _sources_digest(root)
+    except OSError:  # an installed copy without some source: nothing to compare
+        return
+    stamp = lock_path().parent / "tailsitter-kernels.sha256"
+    try:
+        if stamp.read_text() == digest:
+            return
+    except OSError:
+        pass
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    for rel in KERNEL_SOURCES:
+        stem = Path(rel).stem
+        folder = Path(env) if env else root / Path(rel).parent / "__pycache__"
+        pattern = f"**/{stem}.*.nb[ic]" if env else f"{stem}.*.nb[ic]"
+        for f in folder.glob(pattern):
+            try:
+                f.unlink()
+            except OSError:
+                pass
+    try:
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:
+        pass
 
 
 # The modules whose import compiles every kernel a plant or controller process needs.

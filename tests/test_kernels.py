@@ -193,3 +193,32 @@ def test_cold_cache_compiles_in_parallel_processes(tmp_path):
     assert all(p.returncode == 0 for p in procs), [e for _, e in outs]
     assert len({o for o, _ in outs}) == 1
     assert any((tmp_path / "cache").rglob("*.nbc"))
+
+
+def test_caches_are_dropped_when_a_kernel_source_changes(tmp_path):
+    """numba checks only the cached function's own file; the kernels inline others, so a change
+    to any kernel source must drop every kernel cache (sitl.kernels_build._drop_stale_caches)."""
+    import os
+    import subprocess
+    import sys
+
+    fake = tmp_path / "work" / "controller" / "__pycache__"
+    fake.mkdir(parents=True)
+    names = ["dfl_kernels.advance_lambda-300.py311.nbi", "dfl_kernels.advance_lambda-300.py311.0.nbc",
+             "flat_kernels.flat_input-90.py311.nbi", "unrelated.f-1.py311.nbi"]
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    code = "import sitl.kernels_build as k; k._drop_stale_caches()"
+
+    def run() -> set[str]:
+        subprocess.run([sys.executable, "-c", code], env=env, check=True)
+        return {p.name for p in fake.iterdir()}
+
+    for n in names:
+        (fake / n).write_text("x")
+    (tmp_path / "tailsitter-kernels.sha256").write_text("an older digest")
+    assert run() == {"unrelated.f-1.py311.nbi"}  # stale: every kernel cache dropped
+    stamp = (tmp_path / "tailsitter-kernels.sha256").read_text()
+    assert len(stamp) == 64
+    for n in names:
+        (fake / n).write_text("x")
+    assert run() == set(names)  # sources unchanged since the stamp: the caches stay

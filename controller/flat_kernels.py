@@ -46,6 +46,17 @@ def _still(vx: float, vy: float, vz: float) -> bool:
 
 
 @njit(cache=True)
+def _defined(p: np.ndarray, prm: np.ndarray) -> tuple[int, float]:
+    """(OK, sign(f'_z)) where eqs (7)-(8) are defined at sigma, else (FORCE or SPEED, 0)."""
+    sgn = _sign_fz(p[2, 2], prm)
+    if sgn == 0.0:
+        return FORCE, 0.0
+    if _still(p[1, 0], p[1, 1], p[1, 2]):
+        return SPEED, 0.0
+    return OK, sgn
+
+
+@njit(cache=True)
 def _checked(p: np.ndarray, psi: np.ndarray, out: np.ndarray) -> int:
     """OK, or OVERFLOW where a finite sigma gave a non-finite result."""
     if all_finite(out) or not (all_finite(p) and all_finite(psi)):
@@ -58,11 +69,9 @@ def attitude_jet(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarra
     """out (3 x 3) = rows q = (psi, phi, theta), dq, ddq from sigma up to p'''' and psi''."""
     vx, vy, vz = p[1, 0], p[1, 1], p[1, 2]
     ax, ay, az = p[2, 0], p[2, 1], p[2, 2]
-    sgn = _sign_fz(az, prm)
-    if sgn == 0.0:
-        return FORCE
-    if _still(vx, vy, vz):
-        return SPEED
+    status, sgn = _defined(p, prm)
+    if status != OK:
+        return status
     phi, theta, dphi, dtheta, ddphi, ddtheta = gen.attitude_accels(
         vx, vy, vz, ax, ay, az, psi[0], prm[M], prm[G], prm[KL], sgn, p[3, 0], p[3, 1], p[3, 2],
         psi[1], p[4, 0], p[4, 1], p[4, 2], psi[2]
@@ -80,11 +89,9 @@ def flat_state(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray)
     """out (12,) = Xi[sigma] (eq 10) from p..p''' and psi, psi'."""
     vx, vy, vz = p[1, 0], p[1, 1], p[1, 2]
     ax, ay, az = p[2, 0], p[2, 1], p[2, 2]
-    sgn = _sign_fz(az, prm)
-    if sgn == 0.0:
-        return FORCE
-    if _still(vx, vy, vz):
-        return SPEED
+    status, sgn = _defined(p, prm)
+    if status != OK:
+        return status
     dpsi = psi[1]
     phi, theta, dphi, dtheta = gen.attitude_rates(
         vx, vy, vz, ax, ay, az, psi[0], prm[M], prm[G], prm[KL], sgn, p[3, 0], p[3, 1], p[3, 2], dpsi

@@ -297,7 +297,7 @@ class DFL:
     def _projecting(self) -> bool:
         return self.project_gamma and self.inv.name == "psi"
 
-    def _project_gamma(self, xi: np.ndarray) -> None:
+    def _project_gamma(self, w: np.ndarray) -> None:
         """Psi: the smallest change of gamma = (x''', y''') that makes the inverse's p'' the point
         closest to the chain's own prediction p''_k = p'' + dt p''' + dt^2/2 nu (of step k-1) on
         the line of accelerations compatible with the measured attitude (eqs A, B).
@@ -310,7 +310,6 @@ class DFL:
         y''' through this change; z''' from the inverse). Noise-free the inverse already returns
         the prediction. For RIM the projection goes through RIM's own map (A, B, C at the proxy):
         through the exact 4 x 4 solve it fights the proxy (docs/controllers.md)."""
-        w = self._measured(xi, self.gamma)
         if self.method == "rim":
             w[self.inv.lam_idx] = self.lam
         gamma = np.array(self.gamma, dtype=np.float64)
@@ -319,11 +318,12 @@ class DFL:
         if status != kn.OK:
             raise SingularFlatMapError(f"{self.name}: the Psi-inverse is singular here")
         self.gamma = gamma
+        w[self.inv.gamma_idx] = gamma
         self._projection = change
 
-    def _exact_p2(self, xi: np.ndarray) -> np.ndarray:
-        """p'' of the Psi-inverse at (xi, gamma) by one linear solve (eqs A-D are affine)."""
-        G, J = self._equations(self._measured(xi, self.gamma))
+    def _exact_p2(self, w: np.ndarray) -> np.ndarray:
+        """p'' of the Psi-inverse at w (state and gamma) by one linear solve (eqs A-D are affine)."""
+        G, J = self._equations(w)
         try:
             return -np.linalg.solve(J[:, self.inv.unknown_idx], G)[0:3]
         except np.linalg.LinAlgError as exc:
@@ -351,11 +351,11 @@ class DFL:
     # -- the control law -------------------------------------------------------------------
     def step(self, t: float, xi: np.ndarray) -> np.ndarray:
         xi = np.ascontiguousarray(xi, dtype=np.float64)
-        if self._projecting():
-            if self._p2_pred is None:  # first step: the chain's p'' starts as the exact inverse's
-                self._p2_pred = self._exact_p2(xi)
-            self._project_gamma(xi)
         w = self._measured(xi, self.gamma)
+        if self._projecting():  # gamma projected, in w too, before the inverse
+            if self._p2_pred is None:  # first step: the chain's p'' starts as the exact inverse's
+                self._p2_pred = self._exact_p2(w)
+            self._project_gamma(w)
         if self.method == "nim":
             self._solve_nim(w)
             J = self._equations(w)[1] if self.secondary is not None else None
@@ -368,8 +368,8 @@ class DFL:
         elif self.method == "rim":
             self._advance_lambda(xi, u, w, nu, k2, dk_dlam, J, Fa_inv)
         self.gamma = self.inv.advance_gamma(self.gamma, nu, self.dt)
-        self._p2_pred = w[9:12] + self.dt * w[12:15] + (0.5 * self.dt * self.dt) * nu
-        if self._projecting():
+        if self._projecting():  # the chain's p'' at the next step (also right after a hand-over)
+            self._p2_pred = w[9:12] + self.dt * w[12:15] + (0.5 * self.dt * self.dt) * nu
             self.internals["gamma_projection"] = self._projection
         self.internals["inverse"] = 0.0 if self.inv.name == "psi" else 1.0
         self.internals["handovers"] = float(self.handovers)

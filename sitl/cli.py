@@ -14,7 +14,7 @@ import numpy as np
 from controller.registry import CONTROLLER_NAMES, allocation_error, make_controller
 from missions.paths import DEFAULT_PATH, PATH_NAMES, get_path
 from sitl.airframe import AirframeError, load_airframe
-from sitl.cliutil import Parser, UsageError, positive, seed_arg
+from sitl.cliutil import Parser, UsageError, add_law_options, law_options, positive, seed_arg
 from sitl.plant import DEFAULT_PHYSICS_RATE
 from sitl.simulate import CSV_COLUMNS, DEFAULT_CONTROL_RATE, SimResult, simulate
 
@@ -51,12 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="controller's model airframe TOML (default: the plant's)")
     sim.add_argument("--force", action="store_true",
                      help="fly a controller on a path where table III says its inverse is singular")
-    sim.add_argument("--no-hold-compensation", action="store_true",
-                     help="apply the law's output as is (no feed-forward hold correction)")
-    sim.add_argument("--no-handover", action="store_true",
-                     help="a DFL flies its own inverse only, with no hand-over near its singular set")
-    sim.add_argument("--no-gamma-projection", action="store_true",
-                     help="the Psi-inverse's gamma as the paper's plain integrator (no projection)")
+    add_law_options(sim)
     sim.add_argument("--csv", type=Path, default=None, help="write one row per control step")
     sim.add_argument("--log", type=Path, default=None, metavar="FILE.mcap",
                      help="write an MCAP flight log for Foxglove and tailsitter plot (docs/logs.md)")
@@ -85,9 +80,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if refusal and not args.force:
         raise UsageError(refusal)
     ctrl = make_controller(args.controller, path, ctrl_af, args.rate,
-                           hold_compensation=not args.no_hold_compensation,
-                           handover=not args.no_handover,
-                           project_gamma=not args.no_gamma_projection)
+                           **law_options(args))
     if args.csv is not None and not args.csv.parent.exists():
         raise UsageError(f"--csv: folder {args.csv.parent} does not exist")
     recorder = None

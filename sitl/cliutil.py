@@ -57,3 +57,20 @@ def positive_int(kind: str):
 
 
 seed_arg = integer("seed", 0)
+
+
+def add_law_options(parser: argparse.ArgumentParser) -> None:
+    """The switches of the control laws' additions to the paper (docs/controllers.md), as
+    ``tailsitter sim`` and ``tailsitter experiment`` take them; ``law_options`` reads them."""
+    parser.add_argument("--no-hold-compensation", action="store_true",
+                        help="apply the law's output as is (no feed-forward hold correction)")
+    parser.add_argument("--no-handover", action="store_true",
+                        help="a DFL flies its own inverse only, with no hand-over near its singular set")
+    parser.add_argument("--no-gamma-projection", action="store_true",
+                        help="the Psi-inverse's gamma as the paper's plain integrator (no projection)")
+
+
+def law_options(args: argparse.Namespace) -> dict[str, bool]:
+    """``make_controller``'s (and ``Campaign``'s) keyword options from ``add_law_options``."""
+    return {"hold_compensation": not args.no_hold_compensation, "handover": not args.no_handover,
+            "project_gamma": not args.no_gamma_projection}

@@ -10,7 +10,7 @@ from pathlib import Path
 from controller.registry import CLOSED_LOOP
 from missions.paths import PATH_NAMES
 from sitl.airframe import load_airframe
-from sitl.cliutil import UsageError, positive, positive_int, seed_arg
+from sitl.cliutil import UsageError, add_law_options, law_options, positive, positive_int, seed_arg
 from sitl.experiment import (
     DEFAULT_RUNS,
     DEFAULT_SAVE_EVERY,
@@ -62,12 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="output folder, must be new or empty (default runs/experiment-<UTC time>)")
     p.add_argument("--save-every", type=positive_int("save-every"), default=DEFAULT_SAVE_EVERY,
                    help=f"keep every N-th control step in the per-run CSV (default {DEFAULT_SAVE_EVERY})")
-    p.add_argument("--no-hold-compensation", action="store_true",
-                   help="apply each law's output as is (no feed-forward hold correction)")
-    p.add_argument("--no-handover", action="store_true",
-                   help="each DFL flies its own inverse only (no hand-over near its singular set)")
-    p.add_argument("--no-gamma-projection", action="store_true",
-                   help="the Psi-inverse's gamma as the paper's plain integrator (no projection)")
+    add_law_options(p)
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_experiment)
@@ -82,9 +77,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     try:
         campaign = Campaign(plant_af, ctrl_af, args.paths, args.controllers, args.runs, args.seed,
                             args.duration, args.rate, args.physics_rate, args.save_every,
-                            hold_compensation=not args.no_hold_compensation,
-                            handover=not args.no_handover,
-                            project_gamma=not args.no_gamma_projection)
+                            **law_options(args))
         res = run_campaign(campaign, out, jobs=args.jobs, scheduler=args.scheduler,
                            progress=not args.no_progress, figures=not args.no_figures,
                            log=lambda m: print(f"tailsitter experiment: {m}", file=sys.stderr))

@@ -109,3 +109,16 @@ def test_no_handover_or_reseed_on_the_nominal_flight(path, name):
         runs.append(simulate(ref, ctrl, AF, 4.0, seed=None))
         assert ctrl.inner.handovers == 0 and ctrl.inner.reseeds == 0
     assert np.array_equal(runs[0].xi, runs[1].xi)
+
+
+def test_sim_cli_no_handover_flies_the_paper_law():
+    """Seed 1518075558: `tailsitter sim` flies through theta = 0 by default, and with
+    --no-handover fails there (exit code 1, the singular inverse named)."""
+    import subprocess
+    import sys
+
+    base = [sys.executable, "-m", "sitl.cli", "sim", "--path", "ascending-turn", "--controller",
+            "theta-dfl-nim", "--seed", "1518075558", "--duration", "1.5"]
+    assert subprocess.run(base, capture_output=True, text=True).returncode == 0
+    bare = subprocess.run(base + ["--no-handover"], capture_output=True, text=True)
+    assert bare.returncode == 1 and "numerical inverse failed" in bare.stderr, bare.stderr

@@ -54,3 +54,25 @@ def test_projection_changes_nothing_noise_free():
     # The chain's p'' prediction and the inverse's differ by the hold's O(dt^2) only: 0.19 mm.
     assert np.abs(runs[0].xi[:, 0:3] - runs[1].xi[:, 0:3]).max() < 1e-3
     assert runs[0].max_position_error() < 0.01
+
+
+
+def test_sim_cli_switch_reaches_the_law():
+    """`tailsitter sim --no-gamma-projection` flies the plain Psi-inverse: its MSE is the
+    in-process one without the projection, the default's the one with it, and they differ."""
+    import json
+    import subprocess
+    import sys
+
+    from sitl.simulate import simulate
+
+    ref = get_path("ascending-turn")
+    base = [sys.executable, "-m", "sitl.cli", "sim", "--path", "ascending-turn", "--controller",
+            "psi-dfl-nim", "--seed", "3", "--duration", "2", "--json"]
+    mse = {}
+    for project, flag in ((True, []), (False, ["--no-gamma-projection"])):
+        out = subprocess.run(base + flag, capture_output=True, text=True, check=True).stdout
+        mse[project] = json.loads(out)["mse"]
+        law = make_controller("psi-dfl-nim", ref, AF, 250.0, project_gamma=project)
+        assert simulate(ref, law, AF, 2.0, 3).mse() == mse[project]
+    assert mse[True] != mse[False]

@@ -140,10 +140,15 @@ def test_launch_flies_a_mission_file_and_logs_mcap_and_tlog(tmp_path, name):
     assert s["controller"]["mission"]["items"] == 21  # the .waypoints home row is not an item
     assert s["mse"]["p"] < 1e-8  # open loop, no noise: the file's reference, from its start state
     log = read_log(s["log"])
-    # 250 flown steps plus the final state; one more when the first armed answer lands after the
-    # wall-clock-paced launcher sent its next state (docs/conventions.md, "Reference clock"): the
-    # controller then also logs the launcher state it released on, at t = 0.
-    assert s["log"] == str(tmp_path / "flight.mcap") and len(log["/state"]) in (251, 252)
+    # The states of the 250 flown steps (t = 0.004 .. 1 s) and, when it arrives before the stop,
+    # the final one (1.004 s); at t = 0 the launcher state released on, plus one more for each
+    # launcher state the wall-clock-paced launcher sent before the first armed answer landed
+    # (docs/conventions.md, "Reference clock"; under load, up to 6 seen).
+    ts = [m["t"] for m in log["/state"]]
+    flown = [t for t in ts if t > 0]
+    assert s["log"] == str(tmp_path / "flight.mcap")
+    assert len(flown) in (250, 251) and flown == sorted(flown) and flown[-1] <= 1.0045
+    assert 1 <= len(ts) - len(flown) <= 10 and all(t == 0 for t in ts[:len(ts) - len(flown)])
     assert {"/reference", "/input", "/tracking_error", "/events", "/vehicle/pose", "/paths"} <= set(log)
     assert max(m["position"] for m in log["/tracking_error"]) < 0.05  # HIL quantisation only
     assert any("Released from the launcher" in m["message"] for m in log["/events"])

@@ -33,11 +33,10 @@ NOISE = ("T1+T2", "T2-T1", "d1+d2", "d2-d1")
 def _chi(law: DFL, xi: np.ndarray, gamma: np.ndarray, p2_chain: np.ndarray | None) -> np.ndarray:
     """The Brunovsky state the law feeds back at xi (with gamma projected onto p2_chain if given)."""
     law.gamma = gamma.copy()
+    w = law._measured(xi, law.gamma)
     if p2_chain is not None:
         law._p2_pred = p2_chain
-        law._project_gamma(xi)
-    w = law._measured(xi)
-    w[law.inv.gamma_idx] = law.gamma
+        law._project_gamma(w)  # gamma projected, in w too
     law._solve_nim(w)
     return np.concatenate([xi[0:3], w[0:3], w[9:12], w[12:15]])
 

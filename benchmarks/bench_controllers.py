@@ -6,12 +6,12 @@ is listed as "not built") this flies ``--path`` from the eq (28) uncertainties o
 * step cost: each ``step(t, xi)`` call timed with ``perf_counter_ns`` inside a closed-loop flight
   (dynamic controllers must be called in sequence, so the steps are timed in flight); median and
   99th percentile over all steps of ``--repeat`` flights;
-* real-time factor: simulated seconds / wall seconds of ``sitl.simulate.simulate`` (plant RK4 at
+* real-time factor: simulated seconds / wall seconds of ``tailsitter.simulate.simulate`` (plant RK4 at
   1 kHz, controller at ``--rate``, reference evaluation), untimed controller, best of the repeats;
 * RIM's speed-up over NIM: the ratio of the median steps, and of the median cost of the inverse
   alone (NIM's scipy solve against RIM's explicit solve and eq-21 update, on reference states).
 
-The first run after a change to a kernel module compiles it (numba, ``sitl.kernels_build``);
+The first run after a change to a kernel module compiles it (numba, ``vehicle.jit``);
 the timings are of compiled code either way, as every kernel is compiled when imported.
 
 Prints a table, then one JSON line. Run:  .venv/bin/python benchmarks/bench_controllers.py
@@ -30,8 +30,8 @@ import numpy as np
 
 from controller.registry import ALLOCATION, CONTROLLER_NAMES, make_controller
 from missions.paths import PATH_NAMES, get_path
-from sitl.airframe import load_airframe
-from sitl.simulate import DEFAULT_CONTROL_RATE, simulate
+from tailsitter.simulate import DEFAULT_CONTROL_RATE, simulate
+from vehicle.airframe import load_airframe
 
 
 class Timed:

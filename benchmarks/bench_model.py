@@ -14,9 +14,9 @@ import numpy as np
 from controller.base import OpenLoop
 from controller.flat import flat_input, flat_state
 from missions.paths import get_path
-from sitl.airframe import load_airframe
 from sitl.plant import Plant
-from sitl.simulate import DEFAULT_CONTROL_RATE, simulate
+from tailsitter.simulate import DEFAULT_CONTROL_RATE, simulate
+from vehicle.airframe import load_airframe
 
 
 def per_call_us(fn, repeats: int = 7, number: int = 2000) -> tuple[float, float]:

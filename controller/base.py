@@ -8,7 +8,7 @@ import numpy as np
 
 from controller.flat import FlatOutput, flat_input
 from controller.kernels import hold_compensated
-from sitl.airframe import Airframe
+from vehicle.airframe import Airframe
 
 
 class Reference(Protocol):

@@ -52,8 +52,8 @@ import numpy as np
 
 from controller.base import Reference
 from controller.flat import SingularFlatMapError, attitude_jet
-from sitl.airframe import Airframe
-from sitl.dynamics import body_rate_jet
+from vehicle.airframe import Airframe
+from vehicle.dynamics import body_rate_jet
 
 DEFAULT_T_P = 1.0  # s, position loop time constant (section IV-A(b))
 DEFAULT_T_Q = 0.1  # s, attitude loop time constant
@@ -70,7 +70,7 @@ def gains(time_constant: float) -> tuple[float, float]:
 
 
 def _rot(psi: float, phi: float, theta: float) -> tuple[float, ...]:
-    """R = rot_z(psi) rot_x(phi) rot_y(theta), row-major (as ``sitl.dynamics.rotation``)."""
+    """R = rot_z(psi) rot_x(phi) rot_y(theta), row-major (as ``vehicle.dynamics.rotation``)."""
     cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
     return (
         cps * cth - sps * sph * sth, -sps * cph, cps * sth + sps * sph * cth,

@@ -42,9 +42,9 @@ from controller import dfl_kernels as kn
 from controller.base import Reference
 from controller.flat import FlatOutput, SingularFlatMapError, flat_input
 from controller.gains import DFLGains
-from sitl.airframe import Airframe
-from sitl.dynamics import gimbal_lock_error
-from sitl.kernels import airframe_params
+from vehicle.airframe import Airframe
+from vehicle.dynamics import gimbal_lock_error
+from vehicle.kernels import airframe_params
 
 NIM_XTOL = 1e-12  # relative step tolerance of scipy's hybrd on the 4 unknowns
 RIM_DAMPING = 0.1  # units of d k''/d lambda; see _advance_lambda

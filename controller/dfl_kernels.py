@@ -23,8 +23,8 @@ from numba import njit, types
 
 from controller import _flat_codegen as gen
 from controller import flat_kernels
-from sitl.kernels import GIMBAL_EPS, KL, G, M, euler_accels, xi_dot_into
-from sitl.kernels_build import A1, A2, F8, I1, I8, precompile
+from vehicle.jit import A1, A2, F8, I1, I8, precompile
+from vehicle.kernels import GIMBAL_EPS, KL, G, M, euler_accels, xi_dot_into
 
 OK = 0
 GIMBAL_LOCK = 1  # cos(phi) = 0 in the measured state

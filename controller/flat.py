@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller import flat_kernels as k
-from sitl.airframe import Airframe
-from sitl.kernels import airframe_params
+from vehicle.airframe import Airframe
+from vehicle.kernels import airframe_params
 
 
 class SingularFlatMapError(ValueError):

@@ -14,8 +14,8 @@ import numpy as np
 from numba import njit
 
 from controller import _flat_codegen as gen
-from sitl.kernels import IXX, IYY, IZZ, K1, K2, K3, KD, KL, G, L, M, all_finite, body_rate_jet
-from sitl.kernels_build import A1, A2, precompile
+from vehicle.jit import A1, A2, precompile
+from vehicle.kernels import IXX, IYY, IZZ, K1, K2, K3, KD, KL, G, L, M, all_finite, body_rate_jet
 
 # Below these magnitudes a map is treated as undefined (units: N for forces, m^2/s^2 for v_x |v|).
 FORCE_EPS = 1e-9

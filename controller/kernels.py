@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from sitl.kernels_build import A1, precompile
+from vehicle.jit import A1, precompile
 
 
 @njit(cache=True)

@@ -8,7 +8,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from controller.base import Controller, HoldCompensation, OpenLoop, Reference
-from sitl.airframe import Airframe
+from vehicle.airframe import Airframe
 
 # Table III as reconstructed in the errata: the Theta-inverse is singular on the acrobatic turn
 # (theta crosses 0), the Psi-inverse on landing and take-off (phi = dphi = dpsi = 0).

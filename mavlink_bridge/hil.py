@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl import wire
+from mavlink_bridge import wire
 
 if TYPE_CHECKING:
     from mavlink_bridge.node import Autopilot

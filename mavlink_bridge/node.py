@@ -9,7 +9,7 @@ The flight: the vehicle sits on the plant's launcher until it is armed *and* in 
 a mission stored (or armed and told to take off, MAV_CMD_NAV_TAKEOFF: released into a loiter);
 the first state answered then is the release, t = 0 of the reference (docs/conventions.md,
 "Reference clock"). The controller is built once, at the release, on a ``FlightReference``
-(mavlink_bridge/flight.py) whose segments are switched in flight: pause = a loiter, resume = the
+(missions/flight.py) whose segments are switched in flight: pause = a loiter, resume = the
 remaining items, a new upload = the new mission, each from the current reference state.
 """
 
@@ -37,8 +37,16 @@ from controller.registry import (
     make_controller,
     singular_point,
 )
+from mavlink_bridge import wire
 from mavlink_bridge.command import CommandService
-from mavlink_bridge.flight import (
+from mavlink_bridge.heartbeat import MODE_HOLD, MODE_MISSION, HeartbeatService
+from mavlink_bridge.hil import HilService
+from mavlink_bridge.link import Link
+from mavlink_bridge.mission import DEFAULT_RETRIES, DEFAULT_TIMEOUT, MissionService
+from mavlink_bridge.parameter import Param, ParameterService
+from mavlink_bridge.statustext import chunks
+from mavlink_bridge.telemetry import TelemetryService
+from missions.flight import (
     LOITER,
     MISSION,
     PATH,
@@ -47,19 +55,11 @@ from mavlink_bridge.flight import (
     loiter_from,
     mission_from,
 )
-from mavlink_bridge.heartbeat import MODE_HOLD, MODE_MISSION, HeartbeatService
-from mavlink_bridge.hil import HilService
-from mavlink_bridge.link import Link
-from mavlink_bridge.mission import DEFAULT_RETRIES, DEFAULT_TIMEOUT, MissionService
-from mavlink_bridge.parameter import Param, ParameterService
-from mavlink_bridge.statustext import chunks
-from mavlink_bridge.telemetry import TelemetryService
 from missions.items import MAV_CMD_NAV_WAYPOINT, MissionError, MissionItem
 from missions.paths import PATH_NAMES, get_path
-from sitl import wire
-from sitl.airframe import Airframe
-from sitl.geodesy import Home, geodetic_to_ned
-from sitl.simulate import DEFAULT_CONTROL_RATE
+from tailsitter.simulate import DEFAULT_CONTROL_RATE
+from vehicle.airframe import Airframe
+from vehicle.geodesy import Home, geodetic_to_ned
 
 SYSID = 1
 COMPID = 1
@@ -101,7 +101,7 @@ class AutopilotConfig:
     duration: float | None = None  # flight length (s); default: the reference's
     mission_timeout: float = DEFAULT_TIMEOUT
     mission_retries: int = DEFAULT_RETRIES
-    log: Path | None = None  # MCAP flight log (sitl/flightlog.py)
+    log: Path | None = None  # MCAP flight log (tailsitter/flightlog.py)
     tlog: Path | None = None  # MAVLink telemetry log of the ground-station link
 
 
@@ -165,7 +165,7 @@ class Autopilot:
         self.stop_requested = False
         self.log = None
         if cfg.log is not None:
-            from sitl.flightlog import FlightLog
+            from tailsitter.flightlog import FlightLog
 
             self.log = FlightLog(cfg.log, metadata={"process": "tailsitter controller",
                                                     "controller": cfg.controller, "path": cfg.path or ""})
@@ -403,7 +403,7 @@ class Autopilot:
         self.takeoff_requested = True
         return None
 
-    # -- switches in flight (mavlink_bridge/flight.py) --------------------------------------------
+    # -- switches in flight (missions/flight.py) --------------------------------------------
     def _switch(self, ref: object, kind: str, t0: float, why: str) -> None:
         f = self.flight
         assert f is not None

@@ -2,7 +2,7 @@
 
 Rates come from the SR_* parameters and from MAV_CMD_SET_MESSAGE_INTERVAL; MAV_CMD_REQUEST_MESSAGE
 sends one message now. Everything is built from the last HIL_STATE_QUATERNION (already in MAVLink
-conventions) and from the reference (through ``sitl.wire``).
+conventions) and from the reference (through ``mavlink_bridge.wire``).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.geodesy import geodetic_to_ned
+from vehicle.geodesy import geodetic_to_ned
 
 if TYPE_CHECKING:
     from mavlink_bridge.node import Autopilot

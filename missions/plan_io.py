@@ -31,7 +31,7 @@ from missions.items import (
     MissionError,
     MissionItem,
 )
-from sitl.geodesy import Home
+from vehicle.geodesy import Home
 
 WPL_HEADER = "QGC WPL 110"
 # NAV commands whose params 5-7 are a position (waypoint, loiters, RTL-free land/take-off, ...)

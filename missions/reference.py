@@ -39,8 +39,8 @@ from missions.items import (
     check_sequence,
     command_name,
 )
-from sitl.airframe import Airframe
-from sitl.geodesy import Home, geodetic_to_ned, ned_to_geodetic
+from vehicle.airframe import Airframe
+from vehicle.geodesy import Home, geodetic_to_ned, ned_to_geodetic
 
 DEFAULT_CRUISE_SPEED = 16.0  # m/s, the speed before any DO_CHANGE_SPEED (paper's turns: 15.7 m/s)
 DEFAULT_LOITER_RADIUS = 50.0  # m, the paper's R; a loiter item with param3 = 0 uses it

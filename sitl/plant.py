@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from sitl import kernels
-from sitl.airframe import Airframe
-from sitl.dynamics import INPUT_NAMES, STATE_NAMES, NonFiniteError, check_finite, gimbal_lock_error
-from sitl.uncertainty import NO_NOISE, Uncertainty
+from sitl.kernels import rk4_hold
+from vehicle import kernels
+from vehicle.airframe import Airframe
+from vehicle.dynamics import INPUT_NAMES, STATE_NAMES, NonFiniteError, check_finite, gimbal_lock_error
+from vehicle.noise import NO_NOISE, Uncertainty
 
 DEFAULT_PHYSICS_RATE = 1000.0  # Hz
 
@@ -61,7 +62,7 @@ class Plant:
         n = self.substeps(dt)
         du = self.uncertainty.sample_input(self.rng)
         xi, clipped = np.empty(12), np.empty(4)
-        status, phi = kernels.rk4_hold(self.xi, u, du, self._lo, self._hi, self.saturated, n, self.dt,
+        status, phi = rk4_hold(self.xi, u, du, self._lo, self._hi, self.saturated, n, self.dt,
                                        self._params, xi, clipped)
         if status == kernels.GIMBAL_LOCK:
             raise gimbal_lock_error(phi)

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from sitl.airframe import DEFAULT_AIRFRAME, AirframeError, load_airframe
 from sitl.plant import Plant
+from vehicle.airframe import DEFAULT_AIRFRAME, AirframeError, load_airframe
 
 GOOD = DEFAULT_AIRFRAME.read_text()
 

@@ -1,11 +1,11 @@
-"""The paper's claims evaluated on campaign runs (sitl/claims.py), on runs with known numbers."""
+"""The paper's claims evaluated on campaign runs (tailsitter/claims.py), on runs with known numbers."""
 
 import json
 from pathlib import Path
 
 import pytest
 
-from sitl.claims import evaluate, write_claims
+from tailsitter.claims import evaluate, write_claims
 
 
 def run(path, ctrl, i, p, v, q, w, final=0.1, status="ok"):

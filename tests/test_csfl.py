@@ -12,10 +12,10 @@ from controller.csfl import CSFL, gains
 from controller.flat import flat_input, flat_state
 from controller.registry import ALLOCATION, make_controller
 from missions.paths import PATHS, get_path
-from sitl.airframe import load_airframe
-from sitl.dynamics import rotation
 from sitl.plant import Plant
-from sitl.simulate import simulate
+from tailsitter.simulate import simulate
+from vehicle.airframe import load_airframe
+from vehicle.dynamics import rotation
 
 AF = load_airframe()
 CSFL_PATHS = [p for p, ctrls in ALLOCATION.items() if "csfl" in ctrls]

@@ -12,9 +12,9 @@ from controller.flat import flat_state
 from controller.gains import DFLGains, chain, chain_lqr
 from controller.registry import ALLOCATION, make_controller
 from missions.paths import get_path
-from sitl.airframe import load_airframe
 from sitl.plant import Plant
-from sitl.simulate import simulate
+from tailsitter.simulate import simulate
+from vehicle.airframe import load_airframe
 
 AF = load_airframe()
 DFLS = ("psi-dfl-nim", "psi-dfl-rim", "theta-dfl-nim", "theta-dfl-rim")
@@ -128,7 +128,7 @@ def test_rim_constraint_decays_like_exp_minus_alpha_t(path, name):
 
 
 def test_cli_refuses_singular_pairs_and_force_flies():
-    base = [sys.executable, "-m", "sitl.cli", "sim", "--path", "landing", "--controller",
+    base = [sys.executable, "-m", "tailsitter.cli", "sim", "--path", "landing", "--controller",
             "psi-dfl-rim", "--no-noise", "--duration", "0.2"]
     r = subprocess.run(base, capture_output=True, text=True)
     assert r.returncode == 2 and "Psi-inverse is singular" in r.stderr and "--force" in r.stderr
@@ -157,8 +157,8 @@ def test_mission_upload_refused_where_the_inverse_is_singular():
     from pymavlink.dialects.v20 import common as ml
 
     from mavlink_bridge.gcs import GroundStation
-    from mavlink_bridge.testing import Rig
     from missions.plan_io import read_mission
+    from tailsitter.rig import Rig
 
     mission = read_mission(Path(__file__).resolve().parents[1] / "missions" / "files" / "landing.plan")
     home = f"{mission.home.lat},{mission.home.lon},{mission.home.alt}"

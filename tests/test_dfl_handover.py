@@ -9,8 +9,8 @@ from controller.dfl import DFL
 from controller.flat import flat_state
 from controller.registry import make_controller
 from missions.paths import get_path
-from sitl.airframe import load_airframe
-from sitl.simulate import simulate
+from tailsitter.simulate import simulate
+from vehicle.airframe import load_airframe
 
 AF = load_airframe()
 
@@ -117,7 +117,7 @@ def test_sim_cli_no_handover_flies_the_paper_law():
     import subprocess
     import sys
 
-    base = [sys.executable, "-m", "sitl.cli", "sim", "--path", "ascending-turn", "--controller",
+    base = [sys.executable, "-m", "tailsitter.cli", "sim", "--path", "ascending-turn", "--controller",
             "theta-dfl-nim", "--seed", "1518075558", "--duration", "1.5"]
     assert subprocess.run(base, capture_output=True, text=True).returncode == 0
     bare = subprocess.run(base + ["--no-handover"], capture_output=True, text=True)

@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sitl.experiment as experiment
+import tailsitter.experiment as experiment
 from controller.registry import ALLOCATION, make_controller
 from missions.paths import get_path
-from sitl.airframe import load_airframe
-from sitl.cli import main
-from sitl.experiment import Campaign, CampaignError, allocated_pairs, run_campaign, run_one, run_seed
-from sitl.simulate import simulate
+from tailsitter.cli import main
+from tailsitter.experiment import Campaign, CampaignError, allocated_pairs, run_campaign, run_one, run_seed
+from tailsitter.simulate import simulate
+from vehicle.airframe import load_airframe
 
 AF = load_airframe()
 TINY = ["--controllers", "csfl", "--paths", "ascending-turn,take-off", "--runs", "2",

@@ -12,9 +12,9 @@ from scipy.integrate import solve_ivp
 
 from controller.flat import FlatOutput, SingularFlatMapError, flat_input, flat_state
 from missions.paths import PATH_NAMES, get_path
-from sitl.airframe import load_airframe
-from sitl.dynamics import euler_rates, rotation, xi_dot
 from sitl.plant import Plant
+from vehicle.airframe import load_airframe
+from vehicle.dynamics import euler_rates, rotation, xi_dot
 
 AF = load_airframe()
 ROOT = Path(__file__).resolve().parents[1]

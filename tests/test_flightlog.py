@@ -16,7 +16,7 @@ import pytest
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
-from sitl.flightlog import (
+from tailsitter.flightlog import (
     STATE_FIELDS,
     TOPIC_CONTROLLER,
     TOPIC_ERROR,
@@ -35,6 +35,7 @@ from sitl.flightlog import (
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
+CLI = (PY, "-m", "tailsitter.cli")
 
 
 def _rot(psi: float, phi: float, theta: float) -> np.ndarray:
@@ -152,7 +153,7 @@ def test_log_reads_back_with_mcaps_reader(tmp_path: Path) -> None:
 
 CRASH_WRITER = r"""
 import sys, numpy as np
-from sitl.flightlog import FlightLog
+from tailsitter.flightlog import FlightLog
 log = FlightLog(sys.argv[1], epoch_ns=0, flush_every=0.5)
 last = None
 k = 0
@@ -211,7 +212,7 @@ def test_cli_sim_log_and_plot(tmp_path: Path) -> None:
     log = tmp_path / "takeoff.mcap"
     png = tmp_path / "takeoff.png"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    r = subprocess.run([PY, "-m", "sitl.cli", "sim", "--path", "take-off", "--no-noise", "--duration", "2",
+    r = subprocess.run([*CLI, "sim", "--path", "take-off", "--no-noise", "--duration", "2",
                         "--log", str(log), "--json"], capture_output=True, text=True, cwd=ROOT, env=env,
                        timeout=120)
     assert r.returncode == 0, r.stderr
@@ -228,23 +229,23 @@ def test_cli_sim_log_and_plot(tmp_path: Path) -> None:
     assert [e["message"] for e in data[TOPIC_EVENTS]][-1] == "end of flight"
     # A closed-loop controller's internals (its ``internals`` property) are on /controller.
     log2 = tmp_path / "csfl.mcap"
-    r = subprocess.run([PY, "-m", "sitl.cli", "sim", "--path", "ascending-turn", "--controller", "csfl",
+    r = subprocess.run([*CLI, "sim", "--path", "ascending-turn", "--controller", "csfl",
                         "--duration", "0.5", "--log", str(log2)], capture_output=True, text=True, cwd=ROOT,
                        env=env, timeout=120)
     assert r.returncode == 0, r.stderr
     ctrl = read_log(log2, (TOPIC_CONTROLLER,))[TOPIC_CONTROLLER]
     assert len(ctrl) == 125 and all(isinstance(v, (int, float)) for v in ctrl[-1].values())
     assert len(ctrl[-1]) > 1  # t and at least one internal quantity
-    r = subprocess.run([PY, "-m", "sitl.cli", "plot", str(log), "--out", str(png)], capture_output=True,
+    r = subprocess.run([*CLI, "plot", str(log), "--out", str(png)], capture_output=True,
                        text=True, cwd=ROOT, env=env, timeout=120)
     assert r.returncode == 0, r.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
-    r = subprocess.run([PY, "-m", "sitl.cli", "plot", str(tmp_path / "missing.mcap")], capture_output=True,
+    r = subprocess.run([*CLI, "plot", str(tmp_path / "missing.mcap")], capture_output=True,
                        text=True, cwd=ROOT, env=env, timeout=120)
     assert r.returncode == 2 and "missing.mcap does not exist" in r.stderr
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap file at all")
-    r = subprocess.run([PY, "-m", "sitl.cli", "plot", str(bad)], capture_output=True, text=True, cwd=ROOT,
+    r = subprocess.run([*CLI, "plot", str(bad)], capture_output=True, text=True, cwd=ROOT,
                        env=env, timeout=120)
     assert r.returncode == 2 and "bad.mcap" in r.stderr and "MCAP" in r.stderr
 

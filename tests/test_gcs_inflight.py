@@ -17,18 +17,18 @@ import pytest
 from pymavlink.dialects.v20 import common as ml
 
 from mavlink_bridge.gcs import GroundStation
-from mavlink_bridge.missionfile import path_items
-from mavlink_bridge.testing import Rig
 from missions.items import MissionItem
+from missions.missionfile import path_items
 from missions.paths import get_path
 from missions.plan_io import Mission, write_waypoints
 from missions.reference import enu_to_latlon_e7
-from sitl.flightlog import read_log, table
+from tailsitter.flightlog import read_log, table
+from tailsitter.rig import Rig
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
-from sitl.geodesy import Home
+from vehicle.geodesy import Home
 
 HOME = Home()
 PAUSED, ACTIVE, COMPLETE, NOT_STARTED = (ml.MISSION_STATE_PAUSED, ml.MISSION_STATE_ACTIVE,

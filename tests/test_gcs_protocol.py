@@ -11,11 +11,11 @@ import pytest
 from pymavlink.dialects.v20 import common as ml
 
 from mavlink_bridge.gcs import GroundStation
-from mavlink_bridge.missionfile import path_items
-from mavlink_bridge.testing import Rig
 from missions.items import MissionItem
+from missions.missionfile import path_items
 from missions.paths import get_path
-from sitl.geodesy import Home, geodetic_to_ned
+from tailsitter.rig import Rig
+from vehicle.geodesy import Home, geodetic_to_ned
 
 ITEMS = path_items(get_path("ascending-turn"), Home(), 4)
 

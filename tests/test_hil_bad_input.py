@@ -11,13 +11,13 @@ import pytest
 from pymavlink.dialects.v20 import common as ml
 
 from controller.flat import flat_state
+from mavlink_bridge import wire
 from mavlink_bridge.gcs import GroundStation
-from mavlink_bridge.missionfile import path_items
-from mavlink_bridge.testing import Rig, free_udp_ports, tailsitter
+from missions.missionfile import path_items
 from missions.paths import get_path
-from sitl import wire
-from sitl.airframe import load_airframe
-from sitl.geodesy import Home
+from tailsitter.rig import Rig, free_udp_ports, tailsitter
+from vehicle.airframe import load_airframe
+from vehicle.geodesy import Home
 
 AF = load_airframe()
 PATH = get_path("ascending-turn")

@@ -16,12 +16,12 @@ import pytest
 
 from controller.registry import make_controller
 from mavlink_bridge.gcs import GroundStation
-from mavlink_bridge.missionfile import path_items
-from mavlink_bridge.testing import Rig, free_udp_ports
+from missions.missionfile import path_items
 from missions.paths import get_path
-from sitl.airframe import load_airframe
-from sitl.geodesy import Home
-from sitl.simulate import simulate
+from tailsitter.rig import Rig, free_udp_ports
+from tailsitter.simulate import simulate
+from vehicle.airframe import load_airframe
+from vehicle.geodesy import Home
 
 DURATION = 3.0
 RATE = 250.0
@@ -93,7 +93,7 @@ def test_tracking_matches_in_process_within_2_percent(flight):
     af = load_airframe()
     path = get_path(PATH)
     ref = simulate(path, make_controller(CONTROLLER, path, af, RATE), af, DURATION, 7, RATE)
-    from mavlink_bridge.cli import summarize
+    from tailsitter.launch import summarize
 
     s = summarize(flight["rig"].plant_log, path, af, RATE, DURATION, None)
     assert s["steps"] == ref.steps == int(DURATION * RATE)

@@ -1,4 +1,4 @@
-"""sitl/wire.py: the paper frame <-> MAVLink conversions, and their framing by pymavlink."""
+"""mavlink_bridge/wire.py: the paper frame <-> MAVLink conversions, and their framing by pymavlink."""
 
 import math
 
@@ -7,11 +7,11 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from controller.flat import flat_state
+from mavlink_bridge import wire
 from missions.paths import get_path
-from sitl import wire
-from sitl.airframe import load_airframe
-from sitl.dynamics import rotation
-from sitl.geodesy import Home
+from vehicle.airframe import load_airframe
+from vehicle.dynamics import rotation
+from vehicle.geodesy import Home
 
 HOME = Home()
 AF = load_airframe()

@@ -12,11 +12,11 @@ import pytest
 from controller import _flat_codegen as gen
 from controller.flat import FlatOutput, attitude_jet, flat_input, flat_state
 from missions.paths import PATH_NAMES, get_path
-from sitl import kernels
-from sitl.airframe import load_airframe
-from sitl.dynamics import GimbalLockError, euler_accels, euler_rates, xi_dot
 from sitl.plant import Plant
-from sitl.uncertainty import PAPER_EQ28, streams
+from vehicle import kernels
+from vehicle.airframe import load_airframe
+from vehicle.dynamics import GimbalLockError, euler_accels, euler_rates, xi_dot
+from vehicle.noise import PAPER_EQ28, streams
 
 AF = load_airframe()
 RNG = np.random.default_rng(2024)
@@ -175,7 +175,7 @@ def test_non_contiguous_and_integer_inputs_work():
 _CHILD = """
 import numpy as np
 from missions.paths import get_path
-from sitl.airframe import load_airframe
+from vehicle.airframe import load_airframe
 from controller.flat import flat_input, flat_state
 from sitl.plant import Plant
 af = load_airframe(); s = get_path("ascending-turn").sigma(1.0)
@@ -197,7 +197,7 @@ def test_cold_cache_compiles_in_parallel_processes(tmp_path):
 
 def test_caches_are_dropped_when_a_kernel_source_changes(tmp_path):
     """numba checks only the cached function's own file; the kernels inline others, so a change
-    to any kernel source must drop every kernel cache (sitl.kernels_build._drop_stale_caches)."""
+    to any kernel source must drop every kernel cache (vehicle.jit._drop_stale_caches)."""
     import os
     import subprocess
     import sys
@@ -207,7 +207,7 @@ def test_caches_are_dropped_when_a_kernel_source_changes(tmp_path):
     names = ["dfl_kernels.advance_lambda-300.py311.nbi", "dfl_kernels.advance_lambda-300.py311.0.nbc",
              "flat_kernels.flat_input-90.py311.nbi", "unrelated.f-1.py311.nbi"]
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
-    code = "import sitl.kernels_build as k; k._drop_stale_caches()"
+    code = "import vehicle.jit as k; k._drop_stale_caches()"
 
     def run() -> set[str]:
         subprocess.run([sys.executable, "-c", code], env=env, check=True)

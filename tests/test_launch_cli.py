@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from mavlink_bridge.missionfile import read_mission_file
-from mavlink_bridge.testing import free_udp_ports, tailsitter
+from missions.missionfile import read_mission_file
 from missions.plan_io import MissionFileError
-from sitl.flightlog import read_log
+from tailsitter.flightlog import read_log
+from tailsitter.rig import free_udp_ports, tailsitter
 
 
 def _ports() -> list[str]:
@@ -158,7 +158,7 @@ def test_launch_flies_a_mission_file_and_logs_mcap_and_tlog(tmp_path, name):
 def test_mission_files_home_row_and_the_legacy_reading(tmp_path):
     m = read_mission_file(FILES / "landing.waypoints")
     assert len(m.items) == 21 and m.items[0].seq == 0 and (m.home.lat, m.home.lon) == (47.397742, 8.545594)
-    legacy = tmp_path / "legacy.waypoints"  # row i = item i, no home row (what missions/regress.py writes)
+    legacy = tmp_path / "legacy.waypoints"  # row i = item i, no home row (what tailsitter/regress.py writes)
     rows = ["QGC WPL 110"] + ["\t".join(str(v) for v in (
         it.seq, 0, it.frame, it.command, it.param1, it.param2, it.param3, it.param4,
         f"{it.x * 1e-7:.7f}", f"{it.y * 1e-7:.7f}", it.z, it.autocontinue)) for it in m.items]

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from mavlink_bridge.testing import Rig
+from tailsitter.rig import Rig
 
 pytest.importorskip("mavsdk")
 
@@ -21,9 +21,9 @@ from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.plugins.action import Action
 from mavsdk.plugins.mission import Mission, MissionItem, MissionPlan
 from mavsdk.plugins.telemetry import Telemetry
-from mavlink_bridge.missionfile import path_items
+from missions.missionfile import path_items
 from missions.paths import get_path
-from sitl.geodesy import Home
+from vehicle.geodesy import Home
 
 out = {}
 m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))

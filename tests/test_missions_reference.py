@@ -35,8 +35,8 @@ from missions.reference import (
     psi_to_yaw_deg,
     solve_spline,
 )
-from sitl.airframe import load_airframe
-from sitl.geodesy import Home
+from vehicle.airframe import load_airframe
+from vehicle.geodesy import Home
 
 ROOT = Path(__file__).resolve().parent.parent
 FILES = ROOT / "missions" / "files"
@@ -483,7 +483,7 @@ def test_waypoints_round_trip(tmp_path: Path) -> None:
 
 
 def test_missions_command_lists_and_checks(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from sitl.cli import main
+    from tailsitter.cli import main
 
     assert main(["missions", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
@@ -522,7 +522,7 @@ def test_closed_loop_flight_of_a_mission_matches_the_analytic_path(name: str) ->
     """CSFL flying the reference rebuilt from the .plan (with the eq-28 bias, seed 0) tracks as it
     does on the analytic path: the same MSE to 1 %."""
     from controller.registry import make_controller
-    from sitl.simulate import simulate
+    from tailsitter.simulate import simulate
 
     ref = build_reference(read_plan(FILES / f"{name}.plan").items, HOME, AF)
     out = {}

@@ -21,8 +21,8 @@ from missions.reference import (
     item_position,
     loiter_reference,
 )
-from sitl.airframe import load_airframe
-from sitl.geodesy import Home
+from vehicle.airframe import load_airframe
+from vehicle.geodesy import Home
 
 AF = load_airframe()
 HOME = Home()

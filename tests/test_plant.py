@@ -6,11 +6,11 @@ import pytest
 from controller.base import OpenLoop
 from controller.flat import flat_state
 from missions.paths import get_path
-from sitl.airframe import load_airframe
-from sitl.dynamics import NonFiniteError
 from sitl.plant import Plant
-from sitl.simulate import simulate
-from sitl.uncertainty import PAPER_EQ28, streams
+from tailsitter.simulate import simulate
+from vehicle.airframe import load_airframe
+from vehicle.dynamics import NonFiniteError
+from vehicle.noise import PAPER_EQ28, streams
 
 AF = load_airframe()
 PATH = get_path("ascending-turn")

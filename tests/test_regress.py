@@ -4,7 +4,7 @@ breached bounds, failures to fly and bad input give non-zero exits and JUnit fai
 
 The whole matrix (14 flights of 10 s simulated) is one ``tailsitter regress --jobs 2`` run shared by
 the parametrized cases (about 35 s of wall time on 2 cores); meanwhile the same flights are computed
-in-process (``sitl.simulate``) and the numbers compared.
+in-process (``tailsitter.simulate``) and the numbers compared.
 """
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ import numpy as np
 import pytest
 
 from controller.registry import ALLOCATION, make_controller
-from mavlink_bridge.testing import tailsitter
 from missions.plan_io import read_mission
 from missions.reference import build_reference
-from missions.regress import DEFAULT_BOUNDS, FILES_DIR, METRICS, bound_from, load_bounds
-from sitl.airframe import load_airframe
-from sitl.simulate import simulate
+from tailsitter.regress import DEFAULT_BOUNDS, FILES_DIR, METRICS, bound_from, load_bounds
+from tailsitter.rig import tailsitter
+from tailsitter.simulate import simulate
+from vehicle.airframe import load_airframe
 
 MATRIX = [(path, ctrl) for path, ctrls in ALLOCATION.items() for ctrl in ctrls]
 RATE = 250.0

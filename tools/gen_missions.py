@@ -24,7 +24,7 @@ if str(ROOT) not in sys.path:
 
 from missions.paths import PATHS  # noqa: E402
 from missions.plan_io import Mission, mission_from_path, plan_dict, waypoints_text  # noqa: E402
-from sitl.geodesy import Home  # noqa: E402
+from vehicle.geodesy import Home  # noqa: E402
 
 OUT_DIR = ROOT / "missions" / "files"
 SAMPLE_DT = 1.0  # s between waypoints

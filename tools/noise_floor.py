@@ -23,9 +23,9 @@ from controller.dfl import DFL
 from controller.flat import flat_input, flat_state
 from controller.gains import DFLGains, chain
 from missions.paths import get_path
-from sitl.airframe import load_airframe
-from sitl.dynamics import xi_dot
-from sitl.uncertainty import PAPER_EQ28
+from vehicle.airframe import load_airframe
+from vehicle.dynamics import xi_dot
+from vehicle.noise import PAPER_EQ28
 
 NOISE = ("T1+T2", "T2-T1", "d1+d2", "d2-d1")
 

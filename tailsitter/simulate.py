@@ -10,10 +10,10 @@ import numpy as np
 
 from controller.base import Controller, Reference
 from controller.flat import SingularFlatMapError, flat_state
-from sitl.airframe import Airframe
-from sitl.dynamics import GimbalLockError, NonFiniteError
 from sitl.plant import DEFAULT_PHYSICS_RATE, Plant
-from sitl.uncertainty import NO_NOISE, PAPER_EQ28, streams
+from vehicle.airframe import Airframe
+from vehicle.dynamics import GimbalLockError, NonFiniteError
+from vehicle.noise import NO_NOISE, PAPER_EQ28, streams
 
 DEFAULT_CONTROL_RATE = 250.0  # Hz, as PX4's lockstep SITL
 

@@ -4,7 +4,7 @@ Files are read with ``missions.plan_io`` (QGroundControl ``.plan``, or ``QGC WPL
 is the home position: the ArduPilot convention, docs/missions.md). One compatibility reading is
 kept: a ``QGC WPL 110`` file whose row 0 is *not* in frame GLOBAL (0) cannot be a home row, so it
 is read the way earlier versions of ``tailsitter sitl`` read every file, row ``i`` = item ``seq
-i`` with no home row (``missions/regress.py`` writes such files for the plant); a note says so on
+i`` with no home row (``tailsitter/regress.py`` writes such files for the plant); a note says so on
 stderr. The default mission of ``tailsitter launch`` samples an analytic path.
 """
 
@@ -17,7 +17,9 @@ import numpy as np
 
 from missions.items import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MissionError, MissionItem
 from missions.plan_io import WPL_HEADER, Mission, MissionFileError, read_mission, read_mission_text
-from sitl.geodesy import Home, ned_to_geodetic
+from vehicle.geodesy import Home, ned_to_geodetic
+
+FILES_DIR = Path(__file__).resolve().parent / "files"  # the shipped missions (package data)
 
 
 def path_items(path: object, home: Home, n: int = 5, duration: float | None = None) -> list[MissionItem]:

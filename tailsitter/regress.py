@@ -10,7 +10,7 @@ error"). The measured numbers are compared with bounds stored beside the mission
 (``missions/files/bounds.toml``, docs/regress.md).
 
 Only the processes' command lines and the MAVLink wire are used: nothing of the bridge is imported
-except ``mavlink_bridge.testing.free_udp_ports``.
+except ``tailsitter.rig.free_udp_ports``.
 """
 
 from __future__ import annotations
@@ -38,14 +38,14 @@ from controller.flat import flat_state
 from controller.registry import ALLOCATION, CONTROLLER_NAMES, allocation_error
 from mavlink_bridge.statustext import Reassembler
 from missions.items import MissionError, MissionItem
+from missions.missionfile import FILES_DIR
 from missions.paths import PATH_NAMES
 from missions.plan_io import Mission, MissionFileError, read_mission
 from missions.reference import MissionReference, build_reference
-from sitl.airframe import Airframe, load_airframe
-from sitl.kernels_build import warm
-from sitl.simulate import DEFAULT_CONTROL_RATE, tracking_mse
+from tailsitter.simulate import DEFAULT_CONTROL_RATE, tracking_mse
+from vehicle.airframe import Airframe, load_airframe
+from vehicle.jit import warm
 
-FILES_DIR = Path(__file__).resolve().parent / "files"
 DEFAULT_BOUNDS = FILES_DIR / "bounds.toml"
 DEFAULT_MARGIN = 3.0
 DEFAULT_TIMEOUT = 120.0  # s of wall time per flight, start to end
@@ -316,7 +316,7 @@ def _pdeathsig() -> None:  # the children die with us even if we are killed outr
 
 def free_ports(n: int) -> list[int]:
     """``n`` free UDP ports on 127.0.0.1 (never the defaults 14550, 14540, 4560)."""
-    from mavlink_bridge.testing import free_udp_ports
+    from tailsitter.rig import free_udp_ports
 
     while True:
         ports = free_udp_ports(n)
@@ -498,7 +498,7 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
     try:
         for name, argv in (("controller", ctrl_argv), ("plant", plant_argv)):
             with errs[name].open("w") as err:
-                procs[name] = subprocess.Popen([sys.executable, "-m", "sitl.cli", *argv], env=env,
+                procs[name] = subprocess.Popen([sys.executable, "-m", "tailsitter.cli", *argv], env=env,
                                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                                stderr=err, preexec_fn=_pdeathsig)
         hb = gcs.recv(lambda msg: msg.get_type() == "HEARTBEAT", min(15.0, left()), alive)

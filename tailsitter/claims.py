@@ -103,7 +103,7 @@ def write_claims(out: Path, claims: dict) -> None:
     lines = [
         "# The paper's claims on this campaign",
         "",
-        "Ratios of median MSE over the runs (same seeds) that both controllers flew (sitl/claims.py).",
+        "Ratios of median MSE over the runs (same seeds) that both controllers flew (tailsitter/claims.py).",
         "",
         f"## (a), (b): DFL / CSFL (p ratio {v['a_p_ratio_range'][0]:.3f} .. "
         f"{v['a_p_ratio_range'][1]:.3f}; below CSFL on v, q and omega: "

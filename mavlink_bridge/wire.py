@@ -7,7 +7,7 @@
 * ``reference_to_ned``: a flat reference sigma(t) as a POSITION_TARGET_LOCAL_NED set-point.
 
 Nothing here opens a socket or encodes a frame: the fields are plain numbers, so both the plant
-process (``sitl/process.py``) and the bridge (``mavlink_bridge/``) call these functions with
+process (``tailsitter/plant_process.py``) and the bridge (``mavlink_bridge/``) call these functions with
 pymavlink doing the framing. Quantisation is that of the wire's integer fields (degE7, mm, cm/s,
 mG) and float32 for the rest.
 """
@@ -19,9 +19,9 @@ from math import asin, atan2, cos, pi, sin, sqrt
 
 import numpy as np
 
-from sitl.airframe import Airframe
-from sitl.dynamics import rotation
-from sitl.geodesy import Home, geodetic_to_ned, ned_to_geodetic
+from vehicle.airframe import Airframe
+from vehicle.dynamics import rotation
+from vehicle.geodesy import Home, geodetic_to_ned, ned_to_geodetic
 
 G_MAVLINK = 9.80665  # m/s^2 per G of the accelerometer fields (not the model's g)
 # ENU (paper world) -> NED, and FLU (paper body) -> FRD: both symmetric, so each is its own inverse.
@@ -102,7 +102,7 @@ def quaternion_to_rotation(q: tuple[float, float, float, float] | np.ndarray) ->
 def attitude_quaternion(psi: float, phi: float, theta: float) -> tuple[float, float, float, float]:
     """The wire quaternion (FRD -> NED) of the paper's angles: R_ned_frd = P R diag(1, -1, -1)."""
     cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
-    # Rows of R (sitl.dynamics.rotation) ...
+    # Rows of R (vehicle.dynamics.rotation) ...
     r0 = (cps * cth - sps * sph * sth, -sps * cph, cps * sth + sps * sph * cth)
     r1 = (sps * cth + cps * sph * sth, cps * cph, sps * sth - cps * sph * cth)
     r2 = (-cph * sth, sph, cph * cth)

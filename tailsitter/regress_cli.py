@@ -1,5 +1,5 @@
 """``tailsitter regress``: fly missions over MAVLink with each allocated controller, check the
-tracking against stored bounds, print a table, write JUnit XML (missions/regress.py, docs/regress.md)."""
+tracking against stored bounds, print a table, write JUnit XML (tailsitter/regress.py, docs/regress.md)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 from controller.registry import CONTROLLER_NAMES
-from sitl.airframe import load_airframe
-from sitl.cliutil import UsageError, positive, positive_int, seed_arg
+from tailsitter.cliutil import UsageError, positive, positive_int, seed_arg
+from vehicle.airframe import load_airframe
 
 
 def controllers_arg(text: str) -> list[str]:
@@ -27,7 +27,7 @@ def controllers_arg(text: str) -> list[str]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from missions.regress import DEFAULT_BOUNDS, DEFAULT_MARGIN, DEFAULT_TIMEOUT, START_COMMANDS
+    from tailsitter.regress import DEFAULT_BOUNDS, DEFAULT_MARGIN, DEFAULT_TIMEOUT, START_COMMANDS
 
     r = sub.add_parser("regress", help="scripted mission regressions: fly missions over MAVLink with each "
                        "allocated controller, check the tracking against stored bounds")

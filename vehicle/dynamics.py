@@ -11,9 +11,9 @@ from math import cos, sin
 
 import numpy as np
 
-from sitl import kernels
-from sitl.airframe import Airframe
-from sitl.kernels import body_rate_jet as body_rate_jet
+from vehicle import kernels
+from vehicle.airframe import Airframe
+from vehicle.kernels import body_rate_jet as body_rate_jet
 
 STATE_NAMES = ("x", "y", "z", "psi", "phi", "theta", "vx", "vy", "vz", "wx", "wy", "wz")
 INPUT_NAMES = ("T1", "T2", "d1", "d2")

@@ -25,8 +25,8 @@ from missions.reference import (
     build_reference,
     loiter_reference,
 )
-from sitl.airframe import Airframe
-from sitl.geodesy import Home
+from vehicle.airframe import Airframe
+from vehicle.geodesy import Home
 
 PATH, MISSION, LOITER = "path", "mission", "loiter"
 

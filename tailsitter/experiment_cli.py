@@ -1,4 +1,4 @@
-"""``tailsitter experiment``: the paper's Monte-Carlo campaign (section IV), see sitl/experiment.py."""
+"""``tailsitter experiment``: the paper's Monte-Carlo campaign (section IV), see tailsitter/experiment.py."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 
 from controller.registry import CLOSED_LOOP
 from missions.paths import PATH_NAMES
-from sitl.airframe import load_airframe
-from sitl.cliutil import UsageError, add_law_options, law_options, positive, positive_int, seed_arg
-from sitl.experiment import (
+from sitl.plant import DEFAULT_PHYSICS_RATE
+from tailsitter.cliutil import UsageError, add_law_options, law_options, positive, positive_int, seed_arg
+from tailsitter.experiment import (
     DEFAULT_RUNS,
     DEFAULT_SAVE_EVERY,
     DEFAULT_SEED,
@@ -19,8 +19,8 @@ from sitl.experiment import (
     CampaignError,
     run_campaign,
 )
-from sitl.plant import DEFAULT_PHYSICS_RATE
-from sitl.simulate import DEFAULT_CONTROL_RATE
+from tailsitter.simulate import DEFAULT_CONTROL_RATE
+from vehicle.airframe import load_airframe
 
 
 def name_list(text: str) -> list[str]:

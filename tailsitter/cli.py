@@ -13,18 +13,18 @@ import numpy as np
 
 from controller.registry import CONTROLLER_NAMES, allocation_error, make_controller
 from missions.paths import DEFAULT_PATH, PATH_NAMES, get_path
-from sitl.airframe import AirframeError, load_airframe
-from sitl.cliutil import Parser, UsageError, add_law_options, law_options, positive, seed_arg
 from sitl.plant import DEFAULT_PHYSICS_RATE
-from sitl.simulate import CSV_COLUMNS, DEFAULT_CONTROL_RATE, SimResult, simulate
+from tailsitter.cliutil import Parser, UsageError, add_law_options, law_options, positive, seed_arg
+from tailsitter.simulate import CSV_COLUMNS, DEFAULT_CONTROL_RATE, SimResult, simulate
+from vehicle.airframe import AirframeError, load_airframe
 
-# Modules that add subcommands through ``register(subparsers)`` (see sitl/cliutil.py).
+# Modules that add subcommands through ``register(subparsers)`` (see tailsitter/cliutil.py).
 SUBCOMMAND_MODULES: tuple[str, ...] = (
-    "sitl.experiment_cli",
-    "mavlink_bridge.cli",
-    "missions.cli",
+    "tailsitter.experiment_cli",
+    "tailsitter.launch",
+    "tailsitter.missions_cli",
 )
-SUBCOMMAND_MODULES += ("missions.regress_cli",)
+SUBCOMMAND_MODULES += ("tailsitter.regress_cli",)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -85,7 +85,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise UsageError(f"--csv: folder {args.csv.parent} does not exist")
     recorder = None
     if args.log is not None:
-        from sitl.flightlog import SimRecorder
+        from tailsitter.flightlog import SimRecorder
 
         if not args.log.parent.exists():
             raise UsageError(f"--log: folder {args.log.parent} does not exist")

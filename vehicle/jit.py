@@ -106,7 +106,7 @@ def precompile(kernels: Sequence[tuple[object, tuple]]) -> None:
 # it caches, not the kernels it calls (inlined from other files): after any of these changes, the
 # caches of all of them are dropped and rebuilt.
 KERNEL_SOURCES = ("controller/_flat_codegen.py", "controller/flat_kernels.py", "controller/kernels.py",
-                  "controller/dfl_kernels.py", "sitl/kernels.py", "sitl/kernels_build.py")
+                  "controller/dfl_kernels.py", "vehicle/kernels.py", "sitl/kernels.py", "vehicle/jit.py")
 _checked = False
 
 
@@ -175,7 +175,8 @@ def _cache_warm() -> bool:
     """Whether numba's cache holds index files for the kernel modules (a cheap guess)."""
     root = Path(__file__).resolve().parents[1]
     env = os.environ.get("NUMBA_CACHE_DIR")
-    for pkg, stem in (("sitl", "kernels"), ("controller", "dfl_kernels"), ("controller", "flat_kernels")):
+    for pkg, stem in (("vehicle", "kernels"), ("sitl", "kernels"), ("controller", "dfl_kernels"),
+                      ("controller", "flat_kernels")):
         folder = Path(env) if env else root / pkg / "__pycache__"
         if not any(folder.glob(f"{stem}.*.nbi")):
             return False

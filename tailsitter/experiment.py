@@ -22,7 +22,7 @@ Output folder::
     fig3_mse.png                            MSE per path and subspace, box plots on a log scale (fig 3)
     fig4_takeoff.png                        take-off tracking, CSFL against Theta-DFL+RIM (fig 4)
 
-MSE as in docs/conventions.md (``sitl.simulate.tracking_mse``): over the N control steps of the
+MSE as in docs/conventions.md (``tailsitter.simulate.tracking_mse``): over the N control steps of the
 flight, t = 0 included. The final position error is taken at the last control step,
 t = duration - 1 / control_rate.
 """
@@ -46,11 +46,11 @@ import numpy as np
 from controller.base import Controller
 from controller.registry import ALLOCATION, CLOSED_LOOP, controller_gains, make_controller
 from missions.paths import PATH_NAMES, get_path
-from sitl.airframe import Airframe
-from sitl.claims import evaluate, write_claims
-from sitl.dynamics import NonFiniteError
 from sitl.plant import DEFAULT_PHYSICS_RATE
-from sitl.simulate import DEFAULT_CONTROL_RATE, simulate
+from tailsitter.claims import evaluate, write_claims
+from tailsitter.simulate import DEFAULT_CONTROL_RATE, simulate
+from vehicle.airframe import Airframe
+from vehicle.dynamics import NonFiniteError
 
 DEFAULT_RUNS = 50
 DEFAULT_SEED = 0

@@ -1,4 +1,4 @@
-"""``tailsitter sitl``, ``tailsitter controller`` and ``tailsitter launch`` (see sitl/cliutil.py)."""
+"""``tailsitter sitl``, ``tailsitter controller`` and ``tailsitter launch`` (see tailsitter/cliutil.py)."""
 
 from __future__ import annotations
 
@@ -18,16 +18,16 @@ import numpy as np
 from controller.base import Reference
 from controller.registry import CONTROLLER_NAMES, allocation_error
 from mavlink_bridge.link import LinkError, parse_url
-from mavlink_bridge.missionfile import path_items, read_mission_file
 from missions.items import MissionError
+from missions.missionfile import path_items, read_mission_file
 from missions.paths import DEFAULT_PATH, PATH_NAMES, get_path
 from missions.plan_io import Mission, MissionFileError, write_plan, write_waypoints
-from sitl.airframe import Airframe, load_airframe
-from sitl.cliutil import UsageError, positive, seed_arg
-from sitl.geodesy import Home
-from sitl.kernels_build import warm
 from sitl.plant import DEFAULT_PHYSICS_RATE
-from sitl.simulate import DEFAULT_CONTROL_RATE, tracking_mse
+from tailsitter.cliutil import UsageError, positive, seed_arg
+from tailsitter.simulate import DEFAULT_CONTROL_RATE, tracking_mse
+from vehicle.airframe import Airframe, load_airframe
+from vehicle.geodesy import Home
+from vehicle.jit import warm
 
 DEFAULT_HIL = "127.0.0.1:4560"
 DEFAULT_GCS = "udpout:127.0.0.1:14550"
@@ -165,7 +165,7 @@ def _reference(args: argparse.Namespace, airframe, mission: Mission | None):
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from sitl.process import PlantProcess, launch_state_for, run_plant
+    from tailsitter.plant_process import PlantProcess, launch_state_for, run_plant
 
     af = load_airframe(args.airframe)
     seed = None if args.no_noise else args.seed
@@ -218,7 +218,7 @@ def _pdeathsig() -> None:  # the child dies with launch, even if launch is kille
 def _spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
     env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
     err = err_path.open("w")
-    return subprocess.Popen([sys.executable, "-m", "sitl.cli", *argv], stdout=subprocess.DEVNULL,
+    return subprocess.Popen([sys.executable, "-m", "tailsitter.cli", *argv], stdout=subprocess.DEVNULL,
                             stderr=err, stdin=subprocess.DEVNULL, env=env, preexec_fn=_pdeathsig)
 
 

@@ -10,12 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from missions.items import MAV_CMD_NAV_WAYPOINT, MissionError
+from missions.missionfile import FILES_DIR
 from missions.plan_io import MissionFileError, read_mission
 from missions.reference import build_reference
-from sitl.airframe import load_airframe
-from sitl.cliutil import UsageError
-
-FILES_DIR = Path(__file__).resolve().parent / "files"
+from tailsitter.cliutil import UsageError
+from vehicle.airframe import load_airframe
 
 
 def shipped_missions() -> list[Path]:
@@ -67,7 +66,7 @@ def cmd_missions(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from sitl.flightlog import (
+    from tailsitter.flightlog import (
         STATE_FIELDS,
         TOPIC_REFERENCE,
         TOPIC_STATE,

@@ -28,14 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from controller.base import Reference
+from mavlink_bridge import wire
 from mavlink_bridge.link import Link
-from sitl import wire
-from sitl.airframe import Airframe
-from sitl.dynamics import GimbalLockError, NonFiniteError, rotation, xi_dot
-from sitl.geodesy import Home
 from sitl.plant import DEFAULT_PHYSICS_RATE, Plant
-from sitl.simulate import DEFAULT_CONTROL_RATE, initial_state
-from sitl.uncertainty import NO_NOISE, PAPER_EQ28, streams
+from tailsitter.simulate import DEFAULT_CONTROL_RATE, initial_state
+from vehicle.airframe import Airframe
+from vehicle.dynamics import GimbalLockError, NonFiniteError, rotation, xi_dot
+from vehicle.geodesy import Home
+from vehicle.noise import NO_NOISE, PAPER_EQ28, streams
 
 PLANT_SYSID = 1
 PLANT_COMPID = 25  # MAV_COMP_ID_USER1: the simulator, not the autopilot (component 1)

@@ -31,7 +31,7 @@ def free_udp_ports(n: int) -> list[int]:
 
 
 def tailsitter(*argv: str) -> list[str]:
-    return [sys.executable, "-m", "sitl.cli", *argv]
+    return [sys.executable, "-m", "tailsitter.cli", *argv]
 
 
 class Rig:
@@ -73,7 +73,7 @@ class Rig:
             stderr=(self.dir / "plant.err").open("w"), env=self.env)
 
     def stop(self, timeout: float = 10.0) -> None:
-        from mavlink_bridge.cli import stop_processes
+        from tailsitter.launch import stop_processes
 
         stop_processes([p for p in (self.plant, self.controller) if p is not None], timeout)
 

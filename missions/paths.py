@@ -14,6 +14,7 @@ from math import cos, pi, sin
 import numpy as np
 
 from controller.flat import FlatOutput
+from missions.catalog import DEFAULT_PATH, PATH_NAMES  # noqa: F401 - re-exported
 
 R_DEFAULT = 50.0
 T_DEFAULT = 10.0
@@ -82,8 +83,7 @@ PATHS = {
     "landing": CubicPath("landing", v_start=(20.0, 1.0), v_end=(1.0, 5.0)),
     "take-off": CubicPath("take-off", v_start=(1.0, 5.0), v_end=(20.0, 1.0)),
 }
-PATH_NAMES = tuple(PATHS)
-DEFAULT_PATH = "ascending-turn"
+assert tuple(PATHS) == PATH_NAMES
 
 
 def get_path(name: str) -> CircularTurn | CubicPath:

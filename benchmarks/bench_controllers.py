@@ -30,8 +30,9 @@ import numpy as np
 
 from controller.registry import ALLOCATION, CONTROLLER_NAMES, make_controller
 from missions.paths import PATH_NAMES, get_path
-from tailsitter.simulate import DEFAULT_CONTROL_RATE, simulate
+from tailsitter.simulate import simulate
 from vehicle.airframe import load_airframe
+from vehicle.conventions import DEFAULT_CONTROL_RATE
 
 
 class Timed:

@@ -15,8 +15,9 @@ from controller.base import OpenLoop
 from controller.flat import flat_input, flat_state
 from missions.paths import get_path
 from sitl.plant import Plant
-from tailsitter.simulate import DEFAULT_CONTROL_RATE, simulate
+from tailsitter.simulate import simulate
 from vehicle.airframe import load_airframe
+from vehicle.conventions import DEFAULT_CONTROL_RATE
 
 
 def per_call_us(fn, repeats: int = 7, number: int = 2000) -> tuple[float, float]:

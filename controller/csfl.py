@@ -54,6 +54,7 @@ from controller.base import Reference
 from controller.flat import SingularFlatMapError, attitude_jet
 from vehicle.airframe import Airframe
 from vehicle.dynamics import body_rate_jet
+from vehicle.frames import rotation_rows
 
 DEFAULT_T_P = 1.0  # s, position loop time constant (section IV-A(b))
 DEFAULT_T_Q = 0.1  # s, attitude loop time constant
@@ -67,16 +68,6 @@ def gains(time_constant: float) -> tuple[float, float]:
     if not time_constant > 0:
         raise ValueError(f"time constant must be positive, got {time_constant}")
     return 1.0 / time_constant**2, 2.0 / time_constant
-
-
-def _rot(psi: float, phi: float, theta: float) -> tuple[float, ...]:
-    """R = rot_z(psi) rot_x(phi) rot_y(theta), row-major (as ``vehicle.dynamics.rotation``)."""
-    cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
-    return (
-        cps * cth - sps * sph * sth, -sps * cph, cps * sth + sps * sph * cth,
-        sps * cth + cps * sph * sth, cps * cph, sps * sth - cps * sph * cth,
-        -cph * sth, sph, cph * cth,
-    )
 
 
 class CSFL:
@@ -170,8 +161,8 @@ class CSFL:
         self.desired = (psid, phic, thc, T)
 
         # 3. Attitude loop, eqs (30)-(31).
-        R = _rot(psi, phi, theta)
-        Rc = _rot(psid, phic, thc)
+        R = rotation_rows(psi, phi, theta)
+        Rc = rotation_rows(psid, phic, thc)
         # M = Rᵀ R_c, M[i, j] = sum_k R[k, i] R_c[k, j]; Delta q = ½ vee(M - Mᵀ).
         r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
         c0, c1, c2, c3, c4, c5, c6, c7, c8 = Rc

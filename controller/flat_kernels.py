@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit
 
 from controller import _flat_codegen as gen
+from vehicle.frames import rotation_rows_jit
 from vehicle.jit import A1, A2, precompile
 from vehicle.kernels import IXX, IYY, IZZ, K1, K2, K3, KD, KL, G, L, M, all_finite, body_rate_jet
 
@@ -117,7 +118,6 @@ def flat_input(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray)
     if status != OK:
         return status
     phi, theta = jet[0, 1], jet[0, 2]
-    cps, sps, cph, sph, cth, sth = cos(psi[0]), sin(psi[0]), cos(phi), sin(phi), cos(theta), sin(theta)
     # Body rate, eq (1), and its time derivative.
     wx, wy, wz, dwx, dwy, dwz = body_rate_jet(phi, theta, jet[1, 0], jet[1, 1], jet[1, 2],
                                               jet[2, 0], jet[2, 1], jet[2, 2])
@@ -129,7 +129,8 @@ def flat_input(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray)
     # Body-frame force and velocity: first column of R (eq 8b: T = f'''_x + k_D v'''_x |v|).
     vx, vy, vz = p[1, 0], p[1, 1], p[1, 2]
     ax, ay, az = p[2, 0], p[2, 1], p[2, 2]
-    r1x, r1y, r1z = cps * cth - sps * sph * sth, sps * cth + cps * sph * sth, -cph * sth
+    r = rotation_rows_jit(psi[0], phi, theta)
+    r1x, r1y, r1z = r[0], r[3], r[6]  # first column of R
     V = sqrt(vx * vx + vy * vy + vz * vz)
     bx = r1x * vx + r1y * vy + r1z * vz
     T = prm[M] * (r1x * ax + r1y * ay + r1z * (az + prm[G])) + prm[KD] * bx * V

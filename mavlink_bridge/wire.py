@@ -15,18 +15,15 @@ mG) and float32 for the rest.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import asin, atan2, cos, pi, sin, sqrt
+from math import sqrt
 
 import numpy as np
 
 from vehicle.airframe import Airframe
-from vehicle.dynamics import rotation
+from vehicle.frames import enu_to_ned, ned_frd_quaternion, paper_angles, rotation, yaw_ned
 from vehicle.geodesy import Home, geodetic_to_ned, ned_to_geodetic
 
 G_MAVLINK = 9.80665  # m/s^2 per G of the accelerometer fields (not the model's g)
-# ENU (paper world) -> NED, and FLU (paper body) -> FRD: both symmetric, so each is its own inverse.
-P_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-D_FLU_FRD = np.diag([1.0, -1.0, -1.0])
 INT16_MAX = 32767
 UINT16_MAX = 65535
 
@@ -60,70 +57,6 @@ def _clamp_int16(v: float) -> int:
     return int(max(-INT16_MAX, min(INT16_MAX, round(v))))
 
 
-def rotation_to_quaternion(r) -> tuple[float, float, float, float]:
-    """(w, x, y, z) of the rotation matrix ``r`` (indexed r[i][j]; Shepperd's method), w >= 0."""
-    r00, r01, r02 = r[0][0], r[0][1], r[0][2]
-    r10, r11, r12 = r[1][0], r[1][1], r[1][2]
-    r20, r21, r22 = r[2][0], r[2][1], r[2][2]
-    tr = r00 + r11 + r22
-    if tr > 0.0:
-        s = 2.0 * sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-    elif r00 > r11 and r00 > r22:
-        s = 2.0 * sqrt(1.0 + r00 - r11 - r22)
-        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
-    elif r11 > r22:
-        s = 2.0 * sqrt(1.0 + r11 - r00 - r22)
-        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
-    else:
-        s = 2.0 * sqrt(1.0 + r22 - r00 - r11)
-        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
-    if w < 0.0:
-        w, x, y, z = -w, -x, -y, -z
-    return float(w), float(x), float(y), float(z)
-
-
-def quaternion_to_rotation(q: tuple[float, float, float, float] | np.ndarray) -> np.ndarray:
-    """The rotation matrix of the quaternion (w, x, y, z), normalised first."""
-    w, x, y, z = (float(c) for c in q)
-    n = sqrt(w * w + x * x + y * y + z * z)
-    if not n > 0.0:
-        raise ValueError(f"attitude quaternion {tuple(q)} has no length")
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def attitude_quaternion(psi: float, phi: float, theta: float) -> tuple[float, float, float, float]:
-    """The wire quaternion (FRD -> NED) of the paper's angles: R_ned_frd = P R diag(1, -1, -1)."""
-    cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
-    # Rows of R (vehicle.dynamics.rotation) ...
-    r0 = (cps * cth - sps * sph * sth, -sps * cph, cps * sth + sps * sph * cth)
-    r1 = (sps * cth + cps * sph * sth, cps * cph, sps * sth - cps * sph * cth)
-    r2 = (-cph * sth, sph, cph * cth)
-    # ... permuted and signed: P R diag(1, -1, -1) takes rows (1, 0, -2), columns (0, -1, -2).
-    return rotation_to_quaternion((
-        (r1[0], -r1[1], -r1[2]),
-        (r0[0], -r0[1], -r0[2]),
-        (-r2[0], r2[1], r2[2]),
-    ))
-
-
-def paper_angles(q: tuple[float, float, float, float] | np.ndarray, psi_hint: float = 0.0) -> np.ndarray:
-    """(psi, phi, theta) of a wire quaternion; psi is unwrapped to the branch nearest ``psi_hint``."""
-    r = P_ENU_NED @ quaternion_to_rotation(q) @ D_FLU_FRD  # body FLU -> world ENU
-    phi = asin(max(-1.0, min(1.0, r[2, 1])))
-    psi = atan2(-r[0, 1], r[1, 1])
-    theta = atan2(-r[2, 0], r[2, 2])
-    psi += 2.0 * pi * round((psi_hint - psi) / (2.0 * pi))
-    return np.array([psi, phi, theta])
-
-
 def state_to_hil(
     xi: np.ndarray,
     time_usec: int,
@@ -147,7 +80,7 @@ def state_to_hil(
         acc = (_clamp_int16(k * fx), _clamp_int16(-k * fy), _clamp_int16(-k * fz))
     return HilState(
         time_usec=int(time_usec),
-        attitude_quaternion=attitude_quaternion(psi, phi, theta),
+        attitude_quaternion=ned_frd_quaternion(psi, phi, theta),
         rollspeed=wx,
         pitchspeed=-wy,
         yawspeed=-wz,
@@ -206,27 +139,13 @@ def controls_to_input(controls: list[float] | tuple[float, ...], airframe: Airfr
     return np.array([controls[0] * ts, controls[1] * ts, controls[2] * ds, controls[3] * ds], dtype=float)
 
 
-def position_to_ned(p: np.ndarray) -> tuple[float, float, float]:
-    """(north, east, down) of a paper world vector (x east, y north, z up)."""
-    return float(p[1]), float(p[0]), -float(p[2])
-
-
-def yaw_ned(psi: float) -> float:
-    """MAVLink yaw (from north, clockwise, in [-pi, pi)) of a nose heading psi (from east, CCW).
-
-    Valid as the heading of the velocity or of the nose in level flight; ATTITUDE's yaw of a
-    pitched-up tailsitter comes from the quaternion instead.
-    """
-    return (pi / 2.0 - psi + pi) % (2.0 * pi) - pi
-
-
 def reference_to_ned(sigma: object) -> dict[str, float]:
     """POSITION_TARGET_LOCAL_NED fields (x, y, z, vx.., afx.., yaw, yaw_rate) of a FlatOutput."""
     p = sigma.p  # type: ignore[attr-defined]
     psi = sigma.psi  # type: ignore[attr-defined]
-    n0, e0, d0 = position_to_ned(p[0])
-    n1, e1, d1 = position_to_ned(p[1])
-    n2, e2, d2 = position_to_ned(p[2])
+    n0, e0, d0 = enu_to_ned(p[0])
+    n1, e1, d1 = enu_to_ned(p[1])
+    n2, e2, d2 = enu_to_ned(p[2])
     return {
         "x": n0, "y": e0, "z": d0, "vx": n1, "vy": e1, "vz": d1,
         "afx": n2, "afy": e2, "afz": d2, "yaw": yaw_ned(float(psi[0])), "yaw_rate": -float(psi[1]),
@@ -238,8 +157,4 @@ def launcher_specific_force(xi: np.ndarray, g: float) -> np.ndarray:
     r = rotation(float(xi[3]), float(xi[4]), float(xi[5]))
     return r.T @ np.array([0.0, 0.0, g])
 
-
-def unwrap_angle(a: float, hint: float) -> float:
-    """``a`` shifted by whole turns to lie within half a turn of ``hint``."""
-    return a + 2.0 * pi * round((hint - a) / (2.0 * pi))
 

@@ -15,11 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from missions.catalog import FILES_DIR  # noqa: F401 - re-exported
 from missions.items import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MissionError, MissionItem
 from missions.plan_io import WPL_HEADER, Mission, MissionFileError, read_mission, read_mission_text
 from vehicle.geodesy import Home, ned_to_geodetic
-
-FILES_DIR = Path(__file__).resolve().parent / "files"  # the shipped missions (package data)
 
 
 def path_items(path: object, home: Home, n: int = 5, duration: float | None = None) -> list[MissionItem]:

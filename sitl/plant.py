@@ -7,10 +7,9 @@ import numpy as np
 from sitl.kernels import rk4_hold
 from vehicle import kernels
 from vehicle.airframe import Airframe
-from vehicle.dynamics import INPUT_NAMES, STATE_NAMES, NonFiniteError, check_finite, gimbal_lock_error
+from vehicle.conventions import DEFAULT_PHYSICS_RATE, INPUT_NAMES, STATE_NAMES
+from vehicle.dynamics import NonFiniteError, check_finite, gimbal_lock_error
 from vehicle.noise import NO_NOISE, Uncertainty
-
-DEFAULT_PHYSICS_RATE = 1000.0  # Hz
 
 
 class Plant:

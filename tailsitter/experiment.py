@@ -46,19 +46,16 @@ import numpy as np
 from controller.base import Controller
 from controller.registry import ALLOCATION, CLOSED_LOOP, controller_gains, make_controller
 from missions.paths import PATH_NAMES, get_path
-from sitl.plant import DEFAULT_PHYSICS_RATE
 from tailsitter.claims import evaluate, write_claims
-from tailsitter.simulate import DEFAULT_CONTROL_RATE, simulate
+from tailsitter.experiment_cli import DEFAULT_RUNS, DEFAULT_SAVE_EVERY, DEFAULT_SEED
+from tailsitter.simulate import simulate
 from vehicle.airframe import Airframe
+from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE, INPUT_NAMES, STATE_NAMES
 from vehicle.dynamics import NonFiniteError
 
-DEFAULT_RUNS = 50
-DEFAULT_SEED = 0
-DEFAULT_SAVE_EVERY = 5  # 50 Hz time series at the default 250 Hz control rate
 SUBSPACES = ("p", "v", "q", "omega")
-STATE_COLUMNS = ("x", "y", "z", "psi", "phi", "theta", "vx", "vy", "vz", "wx", "wy", "wz")
 RUN_CSV_COLUMNS = (
-    ("t",) + STATE_COLUMNS + tuple(f"{c}_d" for c in STATE_COLUMNS) + ("T1", "T2", "d1", "d2")
+    ("t",) + STATE_NAMES + tuple(f"{c}_d" for c in STATE_NAMES) + INPUT_NAMES
 )
 # Fig 4 of the paper compares these two on the take-off.
 FIG4_PATH = "take-off"
@@ -165,7 +162,7 @@ def _run_one(spec: RunSpec) -> RunOutcome:
         "hold_compensation": spec.hold_compensation,
         "handover": spec.handover,
         "project_gamma": spec.project_gamma,
-        "saturated_steps": dict(zip(("T1", "T2", "d1", "d2"), res.saturated.tolist())),
+        "saturated_steps": dict(zip(INPUT_NAMES, res.saturated.tolist())),
         "controller_internals": dict(getattr(ctrl, "internals", {})),  # e.g. CSFL's limit counters
         "wall_s": res.wall_s,
     }

@@ -7,20 +7,16 @@ import sys
 import time
 from pathlib import Path
 
-from controller.registry import CLOSED_LOOP
-from missions.paths import PATH_NAMES
-from sitl.plant import DEFAULT_PHYSICS_RATE
+from controller.catalog import CLOSED_LOOP
+from missions.catalog import PATH_NAMES
 from tailsitter.cliutil import UsageError, add_law_options, law_options, positive, positive_int, seed_arg
-from tailsitter.experiment import (
-    DEFAULT_RUNS,
-    DEFAULT_SAVE_EVERY,
-    DEFAULT_SEED,
-    Campaign,
-    CampaignError,
-    run_campaign,
-)
-from tailsitter.simulate import DEFAULT_CONTROL_RATE
-from vehicle.airframe import load_airframe
+from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE
+
+# The campaign's defaults (tailsitter.experiment reads them from here: this module stays cheap to
+# import, so that ``tailsitter --help`` loads none of the compiled laws).
+DEFAULT_RUNS = 50
+DEFAULT_SEED = 0
+DEFAULT_SAVE_EVERY = 5  # 50 Hz time series at the default 250 Hz control rate
 
 
 def name_list(text: str) -> list[str]:
@@ -71,6 +67,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def cmd_experiment(args: argparse.Namespace) -> int:
     if args.jobs is not None and args.scheduler:
         raise UsageError("--jobs and --scheduler exclude each other (the cluster decides)")
+    from tailsitter.experiment import Campaign, CampaignError, run_campaign
+    from vehicle.airframe import load_airframe
+
     plant_af = load_airframe(args.airframe)
     ctrl_af = load_airframe(args.controller_airframe) if args.controller_airframe else plant_af
     out = args.out or Path("runs") / time.strftime("experiment-%Y%m%d-%H%M%S", time.gmtime())

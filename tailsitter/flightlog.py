@@ -22,8 +22,11 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-STATE_FIELDS = ("x", "y", "z", "psi", "phi", "theta", "vx", "vy", "vz", "wx", "wy", "wz")
-INPUT_FIELDS = ("T1", "T2", "delta1", "delta2")
+from vehicle.conventions import INPUT_NAMES, STATE_NAMES
+from vehicle.frames import enu_flu_quaternion, wrap_angle
+
+STATE_FIELDS = STATE_NAMES
+INPUT_FIELDS = INPUT_NAMES
 WORLD_FRAME = "world"  # the paper's world frame, ENU z up (docs/conventions.md): Foxglove's z-up too
 BODY_FRAME = "base_link"  # the body frame FLU (x''' nose, y''' left wing)
 
@@ -332,17 +335,8 @@ CONTROLLER_SCHEMA = {
 
 
 def attitude_quaternion(psi: float, phi: float, theta: float) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of R = rot_z(psi) rot_x(phi) rot_y(theta): body FLU -> world ENU."""
-    cz, sz = math.cos(psi / 2), math.sin(psi / 2)
-    cx, sx = math.cos(phi / 2), math.sin(phi / 2)
-    cy, sy = math.cos(theta / 2), math.sin(theta / 2)
-    # qz * qx
-    w1, x1, y1, z1 = cz * cx, cz * sx, sz * sx, sz * cx
-    # (qz qx) * qy
-    w = w1 * cy - y1 * sy
-    x = x1 * cy - z1 * sy
-    y = w1 * sy + y1 * cy
-    z = z1 * cy + x1 * sy
+    """(x, y, z, w), Foxglove's order, of R = rot_z(psi) rot_x(phi) rot_y(theta): body FLU -> world ENU."""
+    w, x, y, z = enu_flu_quaternion(psi, phi, theta)
     return x, y, z, w
 
 
@@ -362,10 +356,6 @@ def _dumps(msg: dict[str, Any]) -> bytes:
         return json.dumps(msg, allow_nan=False).encode()
     except ValueError:
         return json.dumps(_nan_to_null(msg), allow_nan=False).encode()
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 class _DirectStream:
@@ -598,7 +588,7 @@ class FlightLog:
                 },
             )
             e = xi - xi_d
-            e[3:6] = _wrap(e[3:6])
+            e[3:6] = wrap_angle(e[3:6])
             err = {
                 "t": t,
                 **{f"e_{n}": float(v) for n, v in zip(STATE_FIELDS, e)},

@@ -7,14 +7,8 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
-
-from missions.items import MAV_CMD_NAV_WAYPOINT, MissionError
-from missions.missionfile import FILES_DIR
-from missions.plan_io import MissionFileError, read_mission
-from missions.reference import build_reference
+from missions.catalog import FILES_DIR
 from tailsitter.cliutil import UsageError
-from vehicle.airframe import load_airframe
 
 
 def shipped_missions() -> list[Path]:
@@ -37,6 +31,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_missions(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from missions.items import MAV_CMD_NAV_WAYPOINT, MissionError
+    from missions.plan_io import MissionFileError, read_mission
+    from missions.reference import build_reference
+    from vehicle.airframe import load_airframe
+
     af = load_airframe(args.airframe)
     files = args.files or shipped_missions()
     status = 0
@@ -94,7 +95,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def plot_tracking(state: np.ndarray, reference: np.ndarray, out: Path, title: str = "") -> None:
+def plot_tracking(state, reference, out: Path, title: str = "") -> None:
     """Fig. 4 of the paper: position and attitude of the flight (solid) and the reference (dashed)."""
     import matplotlib
 

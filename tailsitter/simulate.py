@@ -10,20 +10,14 @@ import numpy as np
 
 from controller.base import Controller, Reference
 from controller.flat import SingularFlatMapError, flat_state
-from sitl.plant import DEFAULT_PHYSICS_RATE, Plant
+from sitl.plant import Plant
 from vehicle.airframe import Airframe
+from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE, INPUT_NAMES, STATE_NAMES
 from vehicle.dynamics import GimbalLockError, NonFiniteError
+from vehicle.frames import wrap_angle
 from vehicle.noise import NO_NOISE, PAPER_EQ28, streams
 
-DEFAULT_CONTROL_RATE = 250.0  # Hz, as PX4's lockstep SITL
-
-CSV_COLUMNS = ("t", "x", "y", "z", "psi", "phi", "theta", "vx", "vy", "vz", "wx", "wy", "wz",
-               "T1", "T2", "d1", "d2")
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles mapped to [-pi, pi)."""
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+CSV_COLUMNS = ("t",) + STATE_NAMES + INPUT_NAMES
 
 
 def tracking_mse(xi: np.ndarray, xi_d: np.ndarray) -> dict[str, float]:

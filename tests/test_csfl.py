@@ -15,7 +15,7 @@ from missions.paths import PATHS, get_path
 from sitl.plant import Plant
 from tailsitter.simulate import simulate
 from vehicle.airframe import load_airframe
-from vehicle.dynamics import rotation
+from vehicle.frames import rotation
 
 AF = load_airframe()
 CSFL_PATHS = [p for p, ctrls in ALLOCATION.items() if "csfl" in ctrls]

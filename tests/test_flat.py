@@ -14,7 +14,8 @@ from controller.flat import FlatOutput, SingularFlatMapError, flat_input, flat_s
 from missions.paths import PATH_NAMES, get_path
 from sitl.plant import Plant
 from vehicle.airframe import load_airframe
-from vehicle.dynamics import euler_rates, rotation, xi_dot
+from vehicle.dynamics import euler_rates, xi_dot
+from vehicle.frames import rotation
 
 AF = load_airframe()
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,8 +9,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from controller.flat import flat_state
 from mavlink_bridge import wire
 from missions.paths import get_path
+from vehicle import frames
 from vehicle.airframe import load_airframe
-from vehicle.dynamics import rotation
+from vehicle.frames import rotation
 from vehicle.geodesy import Home
 
 HOME = Home()
@@ -28,13 +29,13 @@ def frame(h: wire.HilState):
 
 
 def test_heading_east_level_quaternion():
-    q = wire.attitude_quaternion(0.0, 0.0, 0.0)
+    q = frames.ned_frd_quaternion(0.0, 0.0, 0.0)
     assert q == pytest.approx((math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)))
 
 
 def test_quaternion_maps_frd_into_ned():
     psi, phi, theta = 0.4, -0.3, -1.2
-    r_ned_frd = wire.quaternion_to_rotation(wire.attitude_quaternion(psi, phi, theta))
+    r_ned_frd = frames.quaternion_to_rotation(frames.ned_frd_quaternion(psi, phi, theta))
     nose_world = rotation(psi, phi, theta) @ [1.0, 0.0, 0.0]  # ENU
     assert r_ned_frd @ [1.0, 0.0, 0.0] == pytest.approx([nose_world[1], nose_world[0], -nose_world[2]])
     left_world = rotation(psi, phi, theta) @ [0.0, 1.0, 0.0]
@@ -43,7 +44,7 @@ def test_quaternion_maps_frd_into_ned():
 
 def test_hover_pitch_is_nose_up():
     # theta = -90 deg (thrust axis up): MAVLink pitch +90 deg.
-    w, x, y, z = wire.attitude_quaternion(0.0, 0.0, -math.pi / 2)
+    w, x, y, z = frames.ned_frd_quaternion(0.0, 0.0, -math.pi / 2)
     pitch = math.asin(2 * (w * y - z * x))
     assert pitch == pytest.approx(math.pi / 2, abs=1e-6)
 

@@ -7,16 +7,15 @@ body rate omega''' in the body frame. Input u = (T1, T2, delta1, delta2) (errata
 
 from __future__ import annotations
 
-from math import cos, sin
+from math import cos
 
 import numpy as np
 
 from vehicle import kernels
 from vehicle.airframe import Airframe
+from vehicle.conventions import INPUT_NAMES, STATE_NAMES  # noqa: F401 - re-exported
+from vehicle.frames import rotation  # noqa: F401 - re-exported: R of eq (1)
 from vehicle.kernels import body_rate_jet as body_rate_jet
-
-STATE_NAMES = ("x", "y", "z", "psi", "phi", "theta", "vx", "vy", "vz", "wx", "wy", "wz")
-INPUT_NAMES = ("T1", "T2", "d1", "d2")
 
 
 class NonFiniteError(ValueError):
@@ -25,18 +24,6 @@ class NonFiniteError(ValueError):
 
 class GimbalLockError(ValueError):
     """cos(phi) = 0: the yaw-roll-pitch rates of eq (1) are undefined."""
-
-
-def rotation(psi: float, phi: float, theta: float) -> np.ndarray:
-    """R = rot_z(psi) rot_x(phi) rot_y(theta): body (x''') coordinates -> world coordinates."""
-    cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
-    return np.array(
-        [
-            [cps * cth - sps * sph * sth, -sps * cph, cps * sth + sps * sph * cth],
-            [sps * cth + cps * sph * sth, cps * cph, sps * sth - cps * sph * cth],
-            [-cph * sth, sph, cph * cth],
-        ]
-    )
 
 
 def gimbal_lock_error(phi: float) -> GimbalLockError:
@@ -59,14 +46,6 @@ def euler_accels(
     dpsi, dphi, dtheta = rates
     return kernels.euler_accels(float(phi), float(theta), float(dpsi), float(dphi), float(dtheta),
                                 float(w[0]), float(w[2]), float(dw[0]), float(dw[1]), float(dw[2]))
-
-
-def body_rate(phi: float, theta: float, dpsi: float, dphi: float, dtheta: float) -> np.ndarray:
-    """omega''' from the angle rates, eq (1)."""
-    cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)
-    return np.array(
-        [-sth * cph * dpsi + cth * dphi, sph * dpsi + dtheta, cth * cph * dpsi + sth * dphi]
-    )
 
 
 def xi_dot(xi: np.ndarray, u: np.ndarray, af: Airframe) -> np.ndarray:

@@ -106,7 +106,8 @@ def precompile(kernels: Sequence[tuple[object, tuple]]) -> None:
 # it caches, not the kernels it calls (inlined from other files): after any of these changes, the
 # caches of all of them are dropped and rebuilt.
 KERNEL_SOURCES = ("controller/_flat_codegen.py", "controller/flat_kernels.py", "controller/kernels.py",
-                  "controller/dfl_kernels.py", "vehicle/kernels.py", "sitl/kernels.py", "vehicle/jit.py")
+                  "controller/dfl_kernels.py", "vehicle/kernels.py", "sitl/kernels.py", "vehicle/frames.py",
+                  "vehicle/jit.py")
 _checked = False
 
 

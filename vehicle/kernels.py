@@ -15,6 +15,7 @@ import numpy as np
 from numba import njit
 
 from vehicle.airframe import Airframe
+from vehicle.frames import rotation_rows_jit
 from vehicle.jit import A1, F8, precompile
 
 # Layout of the parameter array.
@@ -59,9 +60,10 @@ def xi_dot_into(xi: np.ndarray, u: np.ndarray, prm: np.ndarray, out: np.ndarray)
         return DOMAIN
     vx, vy, vz, wx, wy, wz = xi[6], xi[7], xi[8], xi[9], xi[10], xi[11]
     T1, T2, d1, d2 = u[0], u[1], u[2], u[3]
-    cps, sps, cph, sph, cth, sth = cos(psi), sin(psi), cos(phi), sin(phi), cos(theta), sin(theta)
-    r1x, r1y, r1z = cps * cth - sps * sph * sth, sps * cth + cps * sph * sth, -cph * sth
-    r3x, r3y, r3z = cps * sth + sps * sph * cth, sps * sth - cps * sph * cth, cph * cth
+    cph, sph, cth, sth = cos(phi), sin(phi), cos(theta), sin(theta)
+    r = rotation_rows_jit(psi, phi, theta)
+    r1x, r1y, r1z = r[0], r[3], r[6]  # first and third columns of R
+    r3x, r3y, r3z = r[2], r[5], r[8]
     V = sqrt(vx * vx + vy * vy + vz * vz)
     bx = r1x * vx + r1y * vy + r1z * vz
     bz = r3x * vx + r3y * vy + r3z * vz

@@ -1,0 +1,600 @@
+"""The navigator: the flight state machine of the controller companion (no sockets, no encoding).
+
+As PX4 keeps its navigator apart from its mavlink module, this module decides *what* is flown and
+says so through a small port (``NavigatorPort``: a status text, MISSION_CURRENT's fields, an item
+reached, a branch shift of the heading decoder); ``mavlink_bridge.node`` turns those into MAVLink
+messages. It is driven by ``control`` (one call per plant state) and by the services' requests
+(arm, mode, takeoff, set current item, mission stored).
+
+* Armed and mode: the vehicle sits on the plant's launcher until it is armed *and* in Mission
+  mode with a mission (or an analytic path, MIS_PATH) to fly, or armed and told to take off
+  (MAV_CMD_NAV_TAKEOFF: released into a loiter). The first state answered then is the release,
+  t = 0 of the reference (docs/conventions.md, "Reference clock").
+* The flight: the controller is built once, at the release, on a ``FlightReference``
+  (missions/flight.py) whose segments are switched in flight, each from the current reference
+  state: pause (Hold) = a loiter, resume (Mission) = the remaining items, a jump
+  (MISSION_SET_CURRENT) = the items from there, a new upload = the new mission. A join from a
+  loiter that is not feasible yet is retried every ``RETRY_DT`` s of flight for one turn.
+* Heading branch: the HIL decoder (``HilService``) unwraps psi along the state stream alone, the
+  first state on the principal branch. At the release, when the measured psi is more than half
+  a turn from the reference's psi_d(0), the navigator asks the port to shift the decoder's
+  branch by whole turns, once (``NavigatorPort.rebranch``), so the controller's psi is
+  consistent with its reference from the first step on.
+* Progress: the times at which each item is reached (the mission reference's waypoint times, or
+  the items spread evenly over an analytic path), MISSION_ITEM_REACHED in order, MISSION_CURRENT's
+  state (no mission, not started, active, paused, complete).
+* Mission checks: an upload is refused (MissionError) when it cannot be flown: no reference can
+  be built, or the selected DFL's inverse is singular along it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+# Loaded at start: controller.dfl imports python-control, which takes ~2 s: too long to happen
+# inside a ground station's mission upload (the first DFL singularity check, ``check_mission``).
+import controller.dfl  # noqa: F401
+from controller.catalog import allocation_error
+from controller.flat import FlatOutput, SingularFlatMapError, flat_input, flat_state
+from controller.registry import make_controller, singular_point
+from mavlink_bridge import params as P
+from mavlink_bridge.heartbeat import MODE_HOLD, MODE_MISSION
+from missions.flight import LOITER, MISSION, PATH, FlightReference, jet_of_state, loiter_from, mission_from
+from missions.items import MAV_CMD_NAV_WAYPOINT, MissionError, MissionItem
+from missions.paths import get_path
+from missions.reference import build_reference
+from vehicle.airframe import Airframe
+from vehicle.conventions import period_usec
+from vehicle.geodesy import Home, geodetic_to_ned
+
+RETRY_DT = 0.5  # s of flight between tries to join a mission from the loiter
+LAUNCH_RADIUS = 10.0  # m: a takeoff this near the planned start loiters from the plan's start
+
+
+class NavigatorPort(Protocol):
+    """What the navigator says to the outside (the node turns it into MAVLink)."""
+
+    def statustext(self, severity: int, text: str) -> None: ...
+
+    def mission_current(self, seq: int, total: int, state: int, mode: int) -> None: ...
+
+    def item_reached(self, seq: int) -> None: ...
+
+    def rebranch(self, target_psi: float) -> float:
+        """Shift the heading decoder by whole turns to within half a turn of ``target_psi``;
+        the measured psi after the shift."""
+        ...
+
+
+class FlightLogSink(Protocol):
+    """The flight log (``tailsitter.flightlog.FlightLog`` in the application), injected."""
+
+    def step(self, t: float, xi, u, xi_d, u_ff, internals: dict | None) -> None: ...
+
+    def event(self, t: float, message: str, level: int = 2, name: str = "tailsitter") -> None: ...
+
+    def reference_path(self, t: float, points: np.ndarray, entity_id: str = "reference") -> None: ...
+
+    def close(self) -> None: ...
+
+
+class MissionStore(Protocol):
+    """The stored mission (``MissionService``): its items and the current item."""
+
+    items: tuple[MissionItem, ...]
+    current: int
+
+
+@dataclass
+class Flight:
+    reference: FlightReference
+    controller: object
+    release_usec: int
+    duration: float  # flight time (s) at which the active mission (or path) ends
+    reach_times: list[tuple[int, float]]  # (seq, t) in order
+    reached: int = 0  # how many of reach_times are passed
+    complete: bool = False
+    t: float = 0.0
+    u: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    started: bool = True  # a mission (or the path) was started in this flight
+    switches: list[dict] = field(default_factory=list)
+    paths_logged: int = 0
+
+    @property
+    def phase(self) -> str:
+        return self.reference.current.kind
+
+
+def _reach_times(wt: dict) -> list[tuple[int, float]]:
+    return sorted(((s, float(t)) for s, t in wt.items()), key=lambda st: (st[1], st[0]))
+
+
+def _loiter_turn(ref: object) -> float:
+    """The time (s) of one turn of a loiter reference."""
+    return 2 * math.pi * float(getattr(ref, "radius", 50.0)) / float(getattr(ref, "speed", 16.0))
+
+
+class Navigator:
+    def __init__(self, airframe: Airframe, control_rate: float, home: Home, mission: MissionStore,
+                 params: P.ParamSource, port: NavigatorPort, log: FlightLogSink | None = None) -> None:
+        self.airframe = airframe
+        self.control_rate = control_rate
+        self.dt = 1.0 / control_rate
+        self.period_us = period_usec(control_rate)
+        self.home = home
+        self.mission = mission
+        self.params = params
+        self.port = port
+        self.log = log
+        self.armed = False
+        self.mode = MODE_HOLD
+        self.flight: Flight | None = None
+        self.takeoff_requested = False
+        self.controller_params: dict[str, float] | None = None
+        self.controller_errors = 0
+        self._ref_cache: tuple | None = None
+        self._inflight: tuple | None = None  # (items, reference, t0) checked for an upload in flight
+        self._deferred: dict | None = None  # a start/resume waiting on the loiter for a feasible join
+        self._retrying = False
+
+    # -- state ----------------------------------------------------------------------------------
+    @property
+    def in_mission(self) -> bool:
+        return self.mode == MODE_MISSION
+
+    @property
+    def live(self) -> bool:
+        """Whether the actuators are live: armed, and released or being released."""
+        return self.armed and (self.mode == MODE_MISSION or self.flight is not None or self.takeoff_requested)
+
+    @property
+    def released(self) -> bool:
+        return self.flight is not None
+
+    @property
+    def controller_name(self) -> str:
+        return P.controller_name(self.params)
+
+    def path_name(self) -> str | None:
+        return P.path_name(self.params)
+
+    def params_changed(self) -> None:
+        self._ref_cache = None
+
+    # -- reference and mission checks -------------------------------------------------------------
+    def home_item(self, items: tuple[MissionItem, ...] | list[MissionItem]) -> bool:
+        """Whether ``items[0]`` is the home position (ArduPilot convention: MAVProxy's ``wp load``
+        sends row 0 of a .waypoints file, the home, as seq 0): a NAV_WAYPOINT in frame GLOBAL
+        within 1 m of home and 1 m of its altitude, followed by more items. It is then not flown."""
+        if len(items) < 2:
+            return False
+        it = items[0]
+        if it.command != MAV_CMD_NAV_WAYPOINT or it.frame not in (
+                mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
+            return False
+        north, east, down = geodetic_to_ned(it.lat, it.lon, it.z, self.home)
+        return math.hypot(north, east) < 1.0 and abs(down) < 1.0
+
+    def reference(self) -> object | None:
+        """The reference to fly: the analytic path (MIS_PATH > 0) or the mission's."""
+        key = (self.path_name(), self.mission.items)
+        if self._ref_cache is not None and self._ref_cache[0] == key:
+            return self._ref_cache[1]
+        ref = None
+        if key[0] is not None:
+            ref = get_path(key[0])
+        elif self.mission.items:
+            try:
+                ref = build_reference(self.mission.items, self.home, self.airframe,
+                                      home_item=self.home_item(self.mission.items))
+            except MissionError:
+                ref = None
+        self._ref_cache = (key, ref)
+        return ref
+
+    def setpoint(self) -> FlatOutput | None:
+        """sigma_d now: of the flight, or at t = 0 of the reference it would fly."""
+        ref = self.flight.reference if self.flight else self.reference()
+        if ref is None:
+            return None
+        return ref.sigma(self.flight.t if self.flight else 0.0)  # type: ignore[attr-defined]
+
+    def check_mission(self, items: tuple[MissionItem, ...]) -> None:
+        """Raise MissionError when ``items`` cannot be flown (the upload is then rejected).
+
+        In flight, flying a mission in Mission mode, the new mission replaces it at once: it is
+        built here from the current reference state (and kept for ``mission_changed``)."""
+        self._inflight = None
+        f = self.flight
+        if f is not None and self.armed and self.in_mission and f.phase == MISSION:
+            t0 = f.t + self.dt
+            ref = mission_from(items, self._first_flown(items, 0), self.home, self.airframe,
+                               f.reference.sigma(t0), t0)
+            self._check_inverse(ref, t0)
+            self._inflight = (items, ref, t0)
+            return
+        if self.path_name() is None:
+            ref = build_reference(items, self.home, self.airframe, home_item=self.home_item(items))
+            self._check_inverse(ref, ref.t0)
+
+    def _check_inverse(self, ref, t0: float) -> None:
+        """MissionError when the selected controller's inverse is singular along the mission."""
+        hit = singular_point(self.controller_name, ref, self.airframe, t0, ref.t_end)
+        if hit is not None:
+            t, why = hit
+            seq = ref.item_at(t) if hasattr(ref, "item_at") else None
+            raise MissionError(seq, f"{self.controller_name} cannot fly it: {why} at "
+                               f"t = {t - t0:.2f} s; choose csfl or the other DFL")
+
+    def _first_flown(self, items: tuple[MissionItem, ...] | list[MissionItem], index: int) -> int:
+        return max(index, 1) if self.home_item(items) else index
+
+    # -- requests: arm, mode, takeoff ---------------------------------------------------------------
+    def arm_refusal(self, link_alive: bool, has_state: bool) -> str | None:
+        """Why arming is refused now (None: it is not); ``link_alive``: plant states arrive,
+        ``has_state``: one was received."""
+        if not link_alive:
+            return "no plant state on the HIL link"
+        if self.flight is None and self.reference() is None and not has_state:
+            return "no mission to fly (upload one first)"
+        path = self.path_name()
+        if self.flight is None and path is not None:
+            why = allocation_error(self.controller_name, path)
+            if why is not None:  # table III: the controller's inverse is singular on this path
+                return why.split(";")[0]
+        return None
+
+    def set_armed(self, armed: bool) -> None:
+        if armed == self.armed:
+            return
+        self.armed = armed
+        if armed:
+            self.port.statustext(mavlink.MAV_SEVERITY_INFO, "Armed" + (
+                "" if self.in_mission or self.flight else ": on the launcher until Mission starts"))
+        else:
+            self.takeoff_requested = False
+            self.port.statustext(mavlink.MAV_SEVERITY_WARNING if self.flight else mavlink.MAV_SEVERITY_INFO,
+                                 "Disarmed" + (" in flight: motors off" if self.flight else ""))
+
+    def set_mode(self, mode: str) -> bool:
+        f = self.flight
+        if mode == self.mode:
+            return True
+        if mode == MODE_MISSION and f is None and self.reference() is None:
+            self.port.statustext(mavlink.MAV_SEVERITY_ERROR, "Mission start denied: no mission uploaded")
+            return False
+        flying = f is not None and self.armed
+        if mode == MODE_MISSION and flying and f.phase == LOITER and not self.resume():
+            return False
+        if mode == MODE_HOLD and flying and f.phase != LOITER and not self.pause():
+            return False
+        self.mode = mode
+        self.port.statustext(mavlink.MAV_SEVERITY_INFO, f"Mode {mode.capitalize()}")
+        return True
+
+    def takeoff(self, link_alive: bool) -> str | None:
+        """MAV_CMD_NAV_TAKEOFF: release from the launcher into a loiter; the refusal, or None."""
+        if self.flight is not None:
+            return "already in flight"
+        if not self.armed:
+            return "arm first"
+        if not link_alive:
+            return "no plant state on the HIL link"
+        self.takeoff_requested = True
+        return None
+
+    # -- switches in flight (missions/flight.py) --------------------------------------------
+    def _switch(self, ref: object, kind: str, t0: float, why: str) -> None:
+        f = self.flight
+        assert f is not None
+        f.reference.switch(t0, ref, kind)
+        if kind == MISSION:
+            f.reach_times = _reach_times(getattr(ref, "waypoint_times", {}))
+            f.reached = 0
+            f.duration = float(getattr(ref, "t_end", math.inf))
+            f.complete = False
+            f.started = True
+        else:
+            f.reach_times, f.reached = [], 0
+        u = None
+        try:
+            u = flat_input(ref.sigma(t0), self.airframe)  # type: ignore[attr-defined]
+        except SingularFlatMapError:
+            pass
+        f.switches.append({"t": t0, "kind": kind, "why": why, "seq": self.mission.current,
+                           "u_ff": None if u is None else [float(v) for v in u]})
+        self._log_path(ref, t0, kind)
+        self.send_mission_current()
+
+    def pause(self) -> bool:
+        """Switch to a loiter from the current reference state (Hold / DO_PAUSE_CONTINUE 0)."""
+        f = self.flight
+        assert f is not None
+        self._deferred = None
+        if f.complete:  # already on the mission's terminal loiter
+            return True
+        t0 = f.t + self.dt
+        try:
+            ref = loiter_from(f.reference.sigma(t0), t0, self.airframe)
+        except MissionError as exc:
+            self.port.statustext(mavlink.MAV_SEVERITY_ERROR, f"Pause denied: {exc}"[:200])
+            return False
+        self._switch(ref, LOITER, t0, "pause")
+        self.port.statustext(mavlink.MAV_SEVERITY_INFO, f"Paused at item {self.mission.current}: loitering")
+        return True
+
+    def resume(self) -> bool:
+        """Fly the remaining items from the current reference state (Mission / DO_PAUSE_CONTINUE 1)."""
+        f = self.flight
+        assert f is not None
+        items = self.mission.items
+        if not items:
+            self.port.statustext(mavlink.MAV_SEVERITY_ERROR, "Mission start denied: no mission uploaded")
+            return False
+        if f.complete:  # nothing left: keep loitering (MISSION_SET_CURRENT flies it again)
+            return True
+        return self._fly_items(items, self.mission.current, "resume" if f.started else "start")
+
+    def _fly_items(self, items: tuple[MissionItem, ...], index: int, why: str) -> bool:
+        """Switch to ``items[index:]`` from the current reference state. From a loiter, a join that
+        is not feasible now (the item behind, a sharp turn) is retried every RETRY_DT s of flight
+        while the loiter goes on, for one turn at most (``_retry``); elsewhere it is refused."""
+        f = self.flight
+        assert f is not None
+        t0 = f.t + self.dt
+        index = self._first_flown(items, index)
+        try:
+            ref = mission_from(items, index, self.home, self.airframe, f.reference.sigma(t0), t0)
+        except MissionError as exc:
+            if f.phase == LOITER and why in ("start", "resume"):
+                self._deferred = {"items": items, "index": index, "why": why, "next": t0 + RETRY_DT,
+                                  "until": t0 + _loiter_turn(f.reference.current.ref), "error": str(exc)}
+                if not self._retrying:
+                    self.port.statustext(mavlink.MAV_SEVERITY_INFO, f"Mission {why}: loitering until "
+                                         f"item {index} can be joined smoothly")
+                return True
+            self.port.statustext(mavlink.MAV_SEVERITY_ERROR, f"Mission {why} denied: {exc}"[:200])
+            return False
+        self._deferred = None
+        self.mission.current = index
+        self._switch(ref, MISSION, t0, why)
+        self.port.statustext(mavlink.MAV_SEVERITY_INFO, f"Mission {why} at item {index}, t = {t0:.3f} s")
+        return True
+
+    def _retry(self, f: Flight) -> None:
+        d = self._deferred
+        if d is None or f.t + 1e-9 < d["next"]:
+            return
+        if not (self.armed and self.in_mission and f.phase == LOITER) or d["items"] != self.mission.items:
+            self._deferred = None
+            return
+        if f.t > d["until"]:
+            self._deferred = None
+            self.mode = MODE_HOLD
+            self.port.statustext(mavlink.MAV_SEVERITY_ERROR, f"Mission {d['why']} failed after a loiter "
+                                 f"turn: {d['error']}"[:200])
+            self.send_mission_current()
+            return
+        d["next"] = f.t + RETRY_DT
+        self._deferred = None
+        self._retrying = True
+        try:
+            ok = self._fly_items(d["items"], d["index"], d["why"])
+        finally:
+            self._retrying = False
+        if not ok and self._deferred is None:
+            self.mode = MODE_HOLD
+        elif self._deferred is not None:  # still not feasible: keep the first give-up time
+            self._deferred["until"] = d["until"]
+
+    # -- events from the mission service and the HIL link ---------------------------------------
+    def current_changed(self, seq: int) -> bool:
+        """MISSION_SET_CURRENT: in flight, in Mission mode, fly to item ``seq`` now."""
+        f = self.flight
+        if f is None or not self.armed or not self.in_mission:
+            if f is not None:
+                f.complete = False
+            return True
+        f.complete = False
+        return self._fly_items(self.mission.items, seq, "jump")
+
+    def plant_restarted(self) -> None:
+        """The plant process was restarted: back on the launcher, disarmed, mission not started."""
+        was_flying = self.flight is not None
+        self.flight = None
+        self.armed = False
+        self.takeoff_requested = False
+        self.mode = MODE_HOLD
+        self.port.statustext(mavlink.MAV_SEVERITY_WARNING, "Plant restarted: on the launcher, disarmed"
+                             + (" (flight ended)" if was_flying else ""))
+        self.send_mission_current()
+
+    def mission_changed(self) -> None:
+        """A mission was stored (or cleared): in flight, fly it now (checked in ``check_mission``)."""
+        self._ref_cache = None
+        f = self.flight
+        pending, self._inflight = self._inflight, None
+        if f is not None and pending is not None and pending[0] == self.mission.items:
+            _, ref, t0 = pending  # a new mission uploaded in flight: flown at once, from item 0
+            self.mission.current = self._first_flown(self.mission.items, 0)
+            self._switch(ref, MISSION, t0, "upload")
+            self.port.statustext(mavlink.MAV_SEVERITY_INFO, f"New mission flown from item "
+                                 f"{self.mission.current}, t = {t0:.3f} s")
+        elif f is not None and not self.mission.items and self.armed and f.phase == MISSION:
+            self.pause()  # mission cleared in flight: loiter
+            self.mode = MODE_HOLD
+        elif f is not None and f.phase == LOITER:
+            f.complete = False
+            f.started = False if self.mission.items else f.started
+        self.send_mission_current()
+
+    def mission_progress(self) -> tuple[int, int, int, int]:
+        """MISSION_CURRENT's (seq, total, mission_state, mission_mode)."""
+        n = len(self.mission.items)
+        if n == 0:
+            return 0, 0, mavlink.MISSION_STATE_NO_MISSION, int(self.in_mission)
+        f = self.flight
+        seq = min(self.mission.current, n - 1)
+        if f is None or not f.started:
+            return seq, n, mavlink.MISSION_STATE_NOT_STARTED, int(self.in_mission)
+        if f.complete:
+            state = mavlink.MISSION_STATE_COMPLETE
+        elif f.phase == LOITER:
+            state = mavlink.MISSION_STATE_PAUSED
+        else:
+            state = mavlink.MISSION_STATE_ACTIVE
+        return seq, n, state, int(self.in_mission)
+
+    def send_mission_current(self) -> None:
+        self.port.mission_current(*self.mission_progress())
+
+    # -- the control step (one per plant state) ----------------------------------------------------
+    def control(self, usec: int, xi: np.ndarray) -> np.ndarray | None:
+        """The input for the state at ``usec``; None while the actuators are not live."""
+        if not self.live:
+            return None
+        f = self.flight
+        if f is None:
+            f = self._start_flight(usec, xi)
+            if f is None:
+                return None
+            xi = self._rebranch(f, xi)
+        k = (usec - f.release_usec) // self.period_us
+        f.t = k * self.dt if (usec - f.release_usec) % self.period_us == 0 else (usec - f.release_usec) * 1e-6
+        try:
+            u = np.asarray(f.controller.step(f.t, xi), dtype=float)
+            if u.shape != (4,) or not np.all(np.isfinite(u)):
+                raise ValueError(f"controller output {u!r} is not 4 finite numbers")
+            f.u = u
+        except (ValueError, ArithmeticError) as exc:  # hold the last input, say so once
+            self.controller_errors += 1
+            if self.controller_errors == 1:
+                self.port.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Controller error: {exc}"[:200])
+        if self.log is not None:
+            self._log_step(f, xi)
+        self._progress(f)
+        self._retry(f)
+        return f.u
+
+    def _rebranch(self, f: Flight, xi: np.ndarray) -> np.ndarray:
+        """At the release: psi on the branch of the reference's psi_d(0) (whole turns, once)."""
+        target = float(f.reference.sigma(0.0).psi[0])
+        if abs(float(xi[3]) - target) <= math.pi:
+            return xi
+        xi = np.array(xi, dtype=float)
+        xi[3] = self.port.rebranch(target)
+        return xi
+
+    def _launch_jet(self, xi: np.ndarray) -> FlatOutput:
+        """The flat state the loiter after a takeoff starts from: the start of the path or mission
+        the launcher was set up for, when the vehicle is there; else the measured state's jet."""
+        ref = self.reference()
+        if ref is not None:
+            s0 = ref.sigma(0.0)  # type: ignore[attr-defined]
+            if float(np.linalg.norm(np.asarray(s0.p[0]) - xi[0:3])) < LAUNCH_RADIUS:
+                return s0
+        return jet_of_state(xi)
+
+    def _release_reference(self, xi: np.ndarray) -> tuple[object, str] | None:
+        """What the release flies: the mission (or path) in Mission mode, else a loiter."""
+        if self.in_mission:
+            ref = self.reference()
+            if ref is None:
+                return None
+            return ref, PATH if self.path_name() is not None else MISSION
+        try:
+            return loiter_from(self._launch_jet(xi), 0.0, self.airframe), LOITER
+        except MissionError as exc:
+            self.port.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Takeoff: {exc}"[:200])
+            self.set_armed(False)
+            return None
+
+    def _start_flight(self, usec: int, xi: np.ndarray) -> Flight | None:
+        name = self.controller_name
+        released = self._release_reference(xi)
+        if released is None:
+            return None
+        ref, kind = released
+        fref = FlightReference(ref, kind)
+        opts = P.controller_options(self.params, name)
+        try:
+            ctrl = make_controller(name, fref, self.airframe, self.control_rate, **opts)
+        except (NotImplementedError, KeyError, ValueError) as exc:
+            self.port.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Controller {name}: {exc}"[:200])
+            self.set_armed(False)
+            return None
+        self.controller_params = dict(opts.get("params", {}))
+        self.takeoff_requested = False
+        if kind == LOITER:
+            self.flight = Flight(fref, ctrl, usec, math.inf, [], started=False)
+            self.port.statustext(mavlink.MAV_SEVERITY_INFO,
+                                 f"Released from the launcher into a loiter: {name}")
+        else:
+            duration = float(self.params.get("FLT_DURATION")) or float(getattr(ref, "duration", 10.0))
+            reach = self._planned_reach_times(ref, kind, duration)
+            self.flight = Flight(fref, ctrl, usec, duration, reach)
+            self.mission.current = reach[0][0] if reach else 0
+            self.port.statustext(mavlink.MAV_SEVERITY_INFO,
+                                 f"Released from the launcher: {name}, {duration:g} s")
+        self._log_path(ref, 0.0, kind)
+        self.send_mission_current()
+        return self.flight
+
+    def _planned_reach_times(self, ref: object, kind: str, duration: float) -> list[tuple[int, float]]:
+        """(seq, t) of each item: the mission reference's waypoint times, or for an analytic path
+        the items spread evenly over the flight; none after ``duration``."""
+        wt = getattr(ref, "waypoint_times", None)
+        if isinstance(wt, dict) and kind == MISSION:
+            reach = _reach_times(wt)
+        else:
+            n = len(self.mission.items)
+            reach = [(i, duration * (i + 1) / n) for i in range(n)]
+        return [(s, min(t, duration)) for s, t in reach]
+
+    def _progress(self, f: Flight) -> None:
+        if f.phase == LOITER:
+            return
+        changed = False
+        while f.reached < len(f.reach_times) and f.t >= f.reach_times[f.reached][1] - 1e-9:
+            self.port.item_reached(f.reach_times[f.reached][0])
+            f.reached += 1
+            if f.reached < len(f.reach_times):
+                self.mission.current = f.reach_times[f.reached][0]
+            changed = True
+        if not f.complete and f.t >= f.duration - 1e-9:
+            f.complete = True
+            changed = True
+            self.port.statustext(mavlink.MAV_SEVERITY_INFO, f"Mission complete at t = {f.t:.3f} s")
+        if changed:
+            self.send_mission_current()
+
+    # -- the flight log ---------------------------------------------------------------------------
+    def _log_step(self, f: Flight, xi: np.ndarray) -> None:
+        sigma = f.reference.sigma(f.t)
+        try:
+            xi_d = flat_state(sigma, self.airframe)
+            u_ff = flat_input(sigma, self.airframe)
+        except SingularFlatMapError:
+            xi_d, u_ff = None, None
+        value = getattr(f.controller, "internals", None)
+        internals = value() if callable(value) else value
+        self.log.step(f.t, xi, f.u, xi_d, u_ff, internals if isinstance(internals, dict) else None)
+
+    def _log_path(self, ref: object, t0: float, kind: str) -> None:
+        """The new segment's path on /paths (entity ``reference``, then ``reference/N``)."""
+        f = self.flight
+        if self.log is None or f is None:
+            return
+        if kind == LOITER:
+            t1 = float(getattr(ref, "t_entry", t0)) + _loiter_turn(ref)
+        else:
+            t1 = t0 + min(f.duration - t0 if math.isfinite(f.duration) else 60.0, 600.0)
+        ts = np.append(np.arange(t0, t1, 0.1), t1)
+        pts = np.array([ref.sigma(float(t)).p[0] for t in ts])  # type: ignore[attr-defined]
+        self.log.reference_path(t0, pts, f"reference/{f.paths_logged}" if f.paths_logged else "reference")
+        f.paths_logged += 1

@@ -1,0 +1,326 @@
+"""mavlink_bridge/navigator.py without sockets: the flight state machine driven directly.
+
+A fake port records what the navigator says (status texts, MISSION_CURRENT fields, items reached,
+decoder rebranches); the "plant" is the reference's own flat state, fed at the control period.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as ml
+
+from controller.flat import flat_state
+from mavlink_bridge.heartbeat import MODE_HOLD, MODE_MISSION
+from mavlink_bridge.navigator import Navigator
+from mavlink_bridge.parameter import ParameterService
+from mavlink_bridge.params import param_table
+from missions.flight import LOITER, MISSION
+from missions.items import MissionItem
+from missions.missionfile import path_items
+from missions.paths import get_path
+from missions.reference import build_reference, enu_to_latlon_e7
+from vehicle.airframe import load_airframe
+from vehicle.frames import unwrap_angle
+from vehicle.geodesy import Home
+
+HOME = Home()
+RATE = 250.0
+PERIOD_US = 4000
+AF = load_airframe()
+
+
+class Port:
+    """Everything the navigator sends out, in order."""
+
+    def __init__(self) -> None:
+        self.events: list[tuple] = []
+        self.rebranched: list[float] = []
+
+    def statustext(self, severity: int, text: str) -> None:
+        self.events.append(("text", severity, text))
+
+    def mission_current(self, seq: int, total: int, state: int, mode: int) -> None:
+        self.events.append(("current", seq, total, state, mode))
+
+    def item_reached(self, seq: int) -> None:
+        self.events.append(("reached", seq))
+
+    def rebranch(self, target_psi: float) -> float:
+        self.rebranched.append(target_psi)
+        return unwrap_angle(self.psi, target_psi)
+
+    def texts(self) -> list[str]:
+        return [e[2] for e in self.events if e[0] == "text"]
+
+    def reached(self) -> list[int]:
+        return [e[1] for e in self.events if e[0] == "reached"]
+
+    def states(self) -> list[int]:
+        return [e[3] for e in self.events if e[0] == "current"]
+
+    def clear(self) -> None:
+        self.events.clear()
+
+
+class Log:
+    def __init__(self) -> None:
+        self.steps: list[tuple[float, np.ndarray]] = []
+        self.paths: list[str] = []
+
+    def step(self, t, xi, u, xi_d, u_ff, internals) -> None:
+        self.steps.append((t, np.array(xi)))
+
+    def event(self, t, message, level=2, name="tailsitter") -> None:
+        pass
+
+    def reference_path(self, t, points, entity_id="reference") -> None:
+        self.paths.append(entity_id)
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class Store:
+    items: tuple[MissionItem, ...] = ()
+    current: int = 0
+
+
+class Rig:
+    """A navigator, its port, its mission store and a plant that follows the reference exactly."""
+
+    def __init__(self, controller: str = "open-loop", items: list[MissionItem] | None = None) -> None:
+        self.port = Port()
+        self.store = Store(tuple(items or ()))
+        self.params = ParameterService(None, param_table(AF, RATE, controller))
+        self.log = Log()
+        self.nav = Navigator(AF, RATE, HOME, self.store, self.params, self.port, self.log)
+        self.usec = 1_000_000  # the plant has been on the launcher for a second
+        self.ref = build_reference(self.store.items, HOME, AF) if items else None
+        self.psi_offset = 0.0  # what the decoder's branch adds to the measured heading
+
+    def state(self) -> np.ndarray:
+        f = self.nav.flight
+        if f is None:  # on the launcher: the start of the planned reference
+            xi = flat_state(self.ref.sigma(0.0), AF)
+        else:
+            xi = flat_state(f.reference.sigma(f.t + self.nav.dt), AF)
+        xi[3] += self.psi_offset
+        self.port.psi = float(xi[3])
+        return xi
+
+    def step(self, n: int = 1, every: int = 1) -> np.ndarray | None:
+        """``n`` states ``every`` control periods apart; the last input."""
+        u = None
+        for _ in range(n):
+            self.usec += every * PERIOD_US
+            u = self.nav.control(self.usec, self.state())
+        return u
+
+    def fly_until(self, t: float, every: int = 25) -> None:
+        while self.nav.flight.t < t:
+            self.step(every=every)
+
+    def release(self) -> None:
+        self.nav.set_armed(True)
+        assert self.nav.set_mode(MODE_MISSION)
+        assert self.step() is not None
+
+
+def _items(n: int = 4) -> list[MissionItem]:
+    return path_items(get_path("ascending-turn"), HOME, n)
+
+
+def _ahead(nav: Navigator, n: int = 6) -> tuple[MissionItem, ...]:
+    """A DO_CHANGE_SPEED to the current speed and ``n`` waypoints straight ahead of the reference,
+    one per second of flight (as tests/test_gcs_inflight.py uploads in flight)."""
+    s = nav.setpoint()
+    p, v = np.asarray(s.p[0]), np.array([s.p[1][0], s.p[1][1], 0.0])
+    speed = float(np.linalg.norm(v))
+    items = [MissionItem(seq=0, frame=ml.MAV_FRAME_MISSION, command=ml.MAV_CMD_DO_CHANGE_SPEED, param1=1.0,
+                         param2=speed, param3=-1.0)]
+    for k in range(1, n + 1):
+        lat, lon, z = enu_to_latlon_e7(p + v * (2.5 + (k - 1)), HOME)
+        items.append(MissionItem(seq=k, frame=ml.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                 command=ml.MAV_CMD_NAV_WAYPOINT, param4=math.nan, x=lat, y=lon, z=z))
+    return tuple(items)
+
+
+@pytest.fixture(scope="module")
+def flown():
+    """One whole mission flown from the release to its end (shared: building it takes a while)."""
+    rig = Rig(items=_items())
+    rig.release()
+    rig.fly_until(rig.nav.flight.duration + 0.5)
+    return rig
+
+
+def test_launcher_until_armed_and_mission_mode():
+    rig = Rig(items=_items())
+    assert rig.step() is None and rig.nav.flight is None  # disarmed: actuators off
+    rig.nav.set_armed(True)
+    assert rig.step() is None and rig.nav.flight is None  # armed in Hold: still on the launcher
+    assert "Armed: on the launcher until Mission starts" in rig.port.texts()
+    assert not rig.nav.live
+    rig.port.clear()
+    assert rig.nav.set_mode(MODE_MISSION)
+    assert rig.nav.live
+    release_usec = rig.usec + PERIOD_US
+    u = rig.step()
+    assert u is not None and u.shape == (4,) and np.all(np.isfinite(u))
+    f = rig.nav.flight
+    assert f is not None and f.release_usec == release_usec and f.t == 0.0 and f.phase == MISSION
+    texts = rig.port.texts()
+    assert texts[0] == "Mode Mission"
+    assert texts[1].startswith("Released from the launcher: open-loop, ")
+    assert rig.port.events[-3:] == [  # item 0 is the start point: reached at the release
+        ("current", 0, 4, ml.MISSION_STATE_ACTIVE, 1), ("reached", 0),
+        ("current", 1, 4, ml.MISSION_STATE_ACTIVE, 1)]
+    rig.step(3)
+    assert rig.nav.flight.t == pytest.approx(3 / RATE)  # t counts from the release
+    assert rig.log.paths == ["reference"]
+
+
+def test_pause_loiters_and_resume_rejoins():
+    rig = Rig(items=_items())
+    rig.release()
+    rig.fly_until(2.0)
+    rig.port.clear()
+    assert rig.nav.set_mode(MODE_HOLD)
+    f = rig.nav.flight
+    assert f.phase == LOITER and rig.nav.mode == MODE_HOLD
+    assert f.switches[-1]["why"] == "pause"
+    assert f.switches[-1]["t"] == pytest.approx(f.t + 1 / RATE)  # from the next step on
+    texts = rig.port.texts()
+    assert texts[0].startswith("Paused at item ") and texts[-1] == "Mode Hold"
+    assert rig.nav.mission_progress()[2] == ml.MISSION_STATE_PAUSED
+    assert ml.MISSION_STATE_PAUSED in rig.port.states()
+    rig.step(50)
+    assert rig.nav.flight.phase == LOITER  # keeps loitering
+    rig.port.clear()
+    assert rig.nav.set_mode(MODE_MISSION)
+    f = rig.nav.flight
+    if f.phase == LOITER:  # the join was deferred: it is retried while the loiter goes on
+        assert "loitering until item" in rig.port.texts()[0]
+        for _ in range(4000):
+            rig.step()
+            if f.phase == MISSION:
+                break
+    assert f.phase == MISSION and f.switches[-1]["why"] == "resume"
+    assert any(t.startswith("Mission resume at item ") for t in rig.port.texts())
+    assert rig.nav.mission_progress()[2] == ml.MISSION_STATE_ACTIVE
+    assert [s["why"] for s in f.switches] == ["pause", "resume"]
+
+
+def test_mission_uploaded_in_flight_is_flown_at_once():
+    rig = Rig(items=_items())
+    rig.release()
+    rig.fly_until(3.0)
+    new = _ahead(rig.nav)
+    rig.nav.check_mission(new)  # the upload's check builds it from the current reference state
+    rig.port.clear()
+    rig.store.items, rig.store.current = new, 0  # what MissionService._commit does
+    rig.nav.mission_changed()
+    f = rig.nav.flight
+    assert f.phase == MISSION and f.switches[-1]["why"] == "upload"
+    assert f.switches[-1]["t"] == pytest.approx(f.t + 1 / RATE)
+    assert rig.port.texts() == [f"New mission flown from item 0, t = {f.switches[-1]['t']:.3f} s"]
+    assert f.reach_times and f.reached == 0 and not f.complete
+    assert rig.port.events[-1][:3] == ("current", 0, len(new))
+    assert rig.port.events[-1][3] == ml.MISSION_STATE_ACTIVE
+    assert rig.log.paths == ["reference", "reference/1"]
+    rig.fly_until(f.duration + 0.2)
+    assert f.complete and rig.port.reached() == [s for s, _ in f.reach_times]
+
+
+def test_mission_cleared_in_flight_loiters():
+    rig = Rig(items=_items())
+    rig.release()
+    rig.fly_until(1.0)
+    rig.store.items = ()
+    rig.nav.mission_changed()
+    assert rig.nav.flight.phase == LOITER and rig.nav.mode == MODE_HOLD
+    assert rig.port.events[-1] == ("current", 0, 0, ml.MISSION_STATE_NO_MISSION, 0)
+
+
+def test_items_reached_in_order_then_complete(flown):
+    nav, port = flown.nav, flown.port
+    want = sorted(flown.ref.waypoint_times, key=lambda s: (flown.ref.waypoint_times[s], s))
+    assert port.reached() == want == [0, 1, 2, 3]
+    assert nav.flight.complete
+    events = [e for e in port.events if e[0] == "reached" or (e[0] == "text" and "complete" in e[2])]
+    assert events[-1][0] == "text" and events[-1][2].startswith("Mission complete at t = ")
+    assert port.events[-1] == ("current", 3, 4, ml.MISSION_STATE_COMPLETE, 1)
+    # each MISSION_ITEM_REACHED is followed by a MISSION_CURRENT naming the next item
+    for i, e in enumerate(port.events):
+        if e[0] == "reached" and e[1] != want[-1]:
+            nxt = next(x for x in port.events[i:] if x[0] == "current")
+            assert nxt[1] == want[want.index(e[1]) + 1]
+
+
+def test_plant_restart_disarms():
+    rig = Rig(items=_items())
+    rig.release()
+    rig.step(10)
+    rig.port.clear()
+    rig.nav.plant_restarted()
+    nav = rig.nav
+    assert not nav.armed and nav.flight is None and nav.mode == MODE_HOLD and not nav.live
+    assert rig.port.texts() == ["Plant restarted: on the launcher, disarmed (flight ended)"]
+    last = rig.port.events[-1]
+    assert last[0] == "current" and last[2:] == (4, ml.MISSION_STATE_NOT_STARTED, 0)
+    assert rig.step() is None  # back on the launcher
+
+
+def test_refusals():
+    rig = Rig()  # no mission
+    nav = rig.nav
+    assert nav.arm_refusal(link_alive=False, has_state=True) == "no plant state on the HIL link"
+    assert nav.arm_refusal(link_alive=True, has_state=False) == "no mission to fly (upload one first)"
+    assert nav.arm_refusal(link_alive=True, has_state=True) is None  # a takeoff into a loiter is possible
+    assert nav.takeoff(link_alive=True) == "arm first"
+    assert not nav.set_mode(MODE_MISSION)
+    assert rig.port.texts() == ["Mission start denied: no mission uploaded"]
+    assert nav.mode == MODE_HOLD
+    rig.params.params["CTRL_TYPE"].value = 2.0  # psi-dfl-nim, singular on landing (table III)
+    rig.params.params["MIS_PATH"].value = 3.0  # landing
+    assert nav.arm_refusal(link_alive=True, has_state=True).startswith("psi-dfl-nim may not fly landing")
+    nav.set_armed(True)
+    assert nav.takeoff(link_alive=False) == "no plant state on the HIL link"
+
+
+def test_takeoff_releases_into_a_loiter():
+    rig = Rig(items=_items())
+    rig.nav.set_armed(True)
+    assert rig.nav.takeoff(link_alive=True) is None
+    assert rig.step() is not None
+    f = rig.nav.flight
+    assert f.phase == LOITER and not f.started and math.isinf(f.duration)
+    assert rig.port.texts()[-1] == "Released from the launcher into a loiter: open-loop"
+    assert rig.nav.mission_progress()[2] == ml.MISSION_STATE_NOT_STARTED
+    assert rig.nav.takeoff(link_alive=True) == "already in flight"
+
+
+def test_release_rebranches_heading_to_the_reference():
+    rig = Rig(items=_items())
+    rig.psi_offset = -2 * math.pi  # the decoder started on another branch than the reference's
+    rig.release()
+    psi_d0 = float(rig.nav.flight.reference.sigma(0.0).psi[0])
+    assert rig.port.rebranched == [psi_d0]
+    t, xi = rig.log.steps[0]
+    assert t == 0.0 and xi[3] == pytest.approx(psi_d0, abs=1e-9)  # the controller saw the shifted psi
+    rig.psi_offset = 0.0  # the decoder now follows the stream on the shifted branch
+    rig.step(3)
+    assert rig.port.rebranched == [psi_d0]  # once
+
+
+def test_no_rebranch_within_half_a_turn():
+    rig = Rig(items=_items())
+    rig.psi_offset = 0.5  # off, but within half a turn: left alone
+    rig.release()
+    assert rig.port.rebranched == []
+    assert rig.log.steps[0][1][3] == pytest.approx(float(rig.nav.flight.reference.sigma(0.0).psi[0]) + 0.5)

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ("bench_model.py", "bench_controllers.py", "bench_mavlink.py")
+BENCHMARKS = ("bench_cli.py", "bench_model.py", "bench_controllers.py", "bench_mavlink.py")
 
 
 def main() -> int:

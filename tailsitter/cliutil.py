@@ -59,6 +59,18 @@ def positive_int(kind: str):
 seed_arg = integer("seed", 0)
 
 
+def wire_rate(text: str) -> float:
+    """A control rate the HIL link can carry: positive, its period a whole number of µs (time_usec)."""
+    from vehicle.conventions import period_usec
+
+    rate = positive("control rate")(text)
+    try:
+        period_usec(rate)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return rate
+
+
 def add_law_options(parser: argparse.ArgumentParser) -> None:
     """The switches of the control laws' additions to the paper (docs/controllers.md), as
     ``tailsitter sim`` and ``tailsitter experiment`` take them; ``law_options`` reads them."""

@@ -9,7 +9,7 @@ is listed as "not built") this flies ``--path`` from the eq (28) uncertainties o
 * real-time factor: simulated seconds / wall seconds of ``tailsitter.simulate.simulate`` (plant RK4 at
   1 kHz, controller at ``--rate``, reference evaluation), untimed controller, best of the repeats;
 * RIM's speed-up over NIM: the ratio of the median steps, and of the median cost of the inverse
-  alone (NIM's scipy solve against RIM's explicit solve and eq-21 update, on reference states).
+  alone (NIM's scipy solve against RIM's explicit solve and eq (21) update, on reference states).
 
 The first run after a change to a kernel module compiles it (numba, ``vehicle.jit``);
 the timings are of compiled code either way, as every kernel is compiled when imported.
@@ -86,7 +86,7 @@ def bench(name: str, path: str, duration: float, seed: int, rate: float, repeat:
 
 
 def inverse_only(inverse: str, path: str, rate: float, points: int = 400) -> dict[str, float]:
-    """NIM's inverse (scipy root) against RIM's (explicit part, k'', and the eq-21 update), timed
+    """NIM's inverse (scipy root) against RIM's (explicit part, k'', and the eq (21) update), timed
     on the same reference states, interleaved so that machine load hits both alike: the median
     cost of each (us) and their ratio (medians: a preempted call does not count)."""
     from controller.dfl import DFL

@@ -28,7 +28,7 @@ class Controller(Protocol):
 
 
 class OpenLoop:
-    """Feed-forward only: u(t) = Upsilon[sigma_d(t)] (eq 10), the measured state is ignored."""
+    """Feed-forward only: u(t) = Upsilon[sigma_d(t)] (eq (10)), the measured state is ignored."""
 
     name = "open-loop"
 

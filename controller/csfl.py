@@ -4,20 +4,20 @@ One control step, with the measured state xi = (p, q, v, omega''') and the refer
 
 1. **Position loop, eq (29).** v'_c = p''_d - K_p1 (v - v_d) - K_p0 (p - p_d) and the desired
    force f_c = m v'_c + m g e_z (world frame, z up).
-2. **Desired attitude, eqs (7)-(8) with f_c for f.** Heading psi_c = psi_d (the reference heading,
+2. **Desired attitude, eq (7) and eq (8) with f_c for f.** Heading psi_c = psi_d (the reference heading,
    errata appendix B). Roll phi_c = -arctan(f'_c,y / f'_c,z) with f'_c = rot_zᵀ(psi_d) f_c
    (principal branch, errata C5). Pitch from the lift constraint with the *measured* velocity:
    theta_c = atan2(-a_z, a_x), a = f''_c + k_L |v| v'' (errata E2, C5). Total thrust from eq (8b):
    T = c_θ f''_x - s_θ f''_z + k_D |v| (c_θ v''_x - s_θ v''_z), i.e. T = f'''_c,x + k_D v'''_x |v|.
-3. **Attitude loop, eqs (30)-(31).** R_c = R(psi_c, phi_c, theta_c). The attitude error on SO(3)
+3. **Attitude loop, eq (30) and eq (31).** R_c = R(psi_c, phi_c, theta_c). The attitude error on SO(3)
    is Delta q = vee(skew(R(q)ᵀ R_c)) = ½ vee(Rᵀ R_c - R_cᵀ R): for R_c = R exp(ê) it is e to first
    order, the body-frame rotation that takes the vehicle to R_c (the standard geometric error).
    omega'_c = omega'_d - K_q1 (omega - omega_d) + K_q0 Delta q, with the reference's body rate
    omega_d and its derivative omega'_d (from ``controller.flat.attitude_jet``) as feed-forward, and
-   tau_c = I omega'_c + omega × I omega (eq 30). Eq (31) as printed reads K_q1 (omega - omega_d) +
+   tau_c = I omega'_c + omega × I omega (eq (30)). eq (31) as printed reads K_q1 (omega - omega_d) +
    K_q0 Delta q; stabilising needs the rate gain negative (errata appendix B), so the gains here are
    positive and the minus sign is written out.
-4. **Inputs, eqs (8)-(9).** (T1, T2, delta1, delta2) from T and tau_c, the elevon authority
+4. **Inputs, eq (8) and eq (9).** (T1, T2, delta1, delta2) from T and tau_c, the elevon authority
    v'''_x |v| taken at the measured attitude and velocity.
 
 **Tuning (section IV-A(b)).** Each loop is a critically damped second-order system
@@ -33,15 +33,15 @@ which brings that to <= 1e-5 m and 2e-5 deg (tests/test_csfl.py).
 
 **Singular points, handled without NaN** (each is counted in ``self.saturations``):
 
-* f'_c,z -> 0 (eq 7 undefined; the commanded roll would reach the plant's gimbal lock at 90°):
+* f'_c,z -> 0 (eq (7) undefined; the commanded roll would reach the plant's gimbal lock at 90°):
   the roll is limited to |phi_c| <= ``max_roll`` (default 75°). Where f'_c is ~ 0 the roll is 0.
-* a -> 0 (eq 8 undefined): the measured pitch is kept as theta_c.
-* v'''_x |v| -> 0 (eq 9 undefined, no elevon authority: errata E4): the divisor is limited to
+* a -> 0 (eq (8) undefined): the measured pitch is kept as theta_c.
+* v'''_x |v| -> 0 (eq (9) undefined, no elevon authority: errata E4): the divisor is limited to
   ±``min_airflow`` (default 1 m²/s²; the paths keep v'''_x |v| >= 25 m²/s²), so the deflections
   stay bounded and the plant's actuator limits clip them.
 
 With the state on the reference every correction is zero, f_c = f_d, R_c = R_d and the input is
-exactly Upsilon[sigma_d] (eq 10).
+exactly Upsilon[sigma_d] (eq (10)).
 """
 
 from __future__ import annotations
@@ -132,7 +132,7 @@ class CSFL:
         fy = m * (ayd - kp1 * (vy - vyd) - kp0 * (y - yd))
         fz = m * (azd - kp1 * (vz - vzd) - kp0 * (z - zd) + g)
 
-        # 2. Desired attitude, eqs (7)-(8) with f_c and the measured velocity.
+        # 2. Desired attitude, eq (7) and eq (8) with f_c and the measured velocity.
         cps, sps = cos(psid), sin(psid)
         f1x, f1y, f1z = cps * fx + sps * fy, -sps * fx + cps * fy, fz
         if hypot(f1y, f1z) < _TINY:
@@ -160,7 +160,7 @@ class CSFL:
         T = cth * f2x - sth * f2z + kD * V * (cth * v2x - sth * v2z)  # eq (8b)
         self.desired = (psid, phic, thc, T)
 
-        # 3. Attitude loop, eqs (30)-(31).
+        # 3. Attitude loop, eq (30) and eq (31).
         R = rotation_rows(psi, phi, theta)
         Rc = rotation_rows(psid, phic, thc)
         # M = Rᵀ R_c, M[i, j] = sum_k R[k, i] R_c[k, j]; Delta q = ½ vee(M - Mᵀ).

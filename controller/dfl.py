@@ -1,13 +1,13 @@
-"""Psi- and Theta-DFL (sections III-B to III-D, eqs 11-22) with a numerical (NIM) or real-time
+"""Psi- and Theta-DFL (sections III-B to III-D, eq (11) to eq (22)) with a numerical (NIM) or real-time
 Newton-Raphson (RIM) inverse of the flat map.
 
 Per control step, from the measured state xi:
 
-1. invert the flat map: zeta = Xi^-1(xi, gamma) (eq 11 for Psi, eq 12 for Theta), giving the
-   extended state chi = (p, p', p'', p''', psi, psi') (eq 16);
-2. virtual input nu = nu_d - sum K_i Delta sigma^(i) (eqs 13-14, errata E9);
-3. input u = Upsilon(p', p'', p''', nu, psi, psi', nu_psi) (eq 15);
-4. integrate the controller's own states over the hold interval: gamma' = Gamma nu (eq 22) and,
+1. invert the flat map: zeta = Xi^-1(xi, gamma) (eq (11) for Psi, eq (12) for Theta), giving the
+   extended state chi = (p, p', p'', p''', psi, psi') (eq (16));
+2. virtual input nu = nu_d - sum K_i Delta sigma^(i) (eq (13) and eq (14), errata E9);
+3. input u = Upsilon(p', p'', p''', nu, psi, psi', nu_psi) (eq (15));
+4. integrate the controller's own states over the hold interval: gamma' = Gamma nu (eq (22)) and,
    for RIM, the proxy lambda of eq (21).
 
 Which variables are dependent (zeta) and which independent (gamma), errata E8:
@@ -19,7 +19,7 @@ NIM solves the non-trivial part of zeta (4 unknowns) every step with ``scipy.opt
 on Xi(zeta, gamma) - xi = 0 in (phi, theta, phi', theta'), with the analytic Jacobian generated
 by ``tools/gen_flat.py``, warm-started from the previous step, to ``NIM_XTOL``.
 
-RIM follows eqs (18)-(21). zeta' (explicit part) comes from the first equations of eq (17) and
+RIM follows eq (18) to eq (21). zeta' (explicit part) comes from the first equations of eq (17) and
 its time derivative, which are affine in p'' given the state: Psi: zeta' = p'' from (A, B, C),
 proxy lambda = z'''; Theta: zeta' = (x'', y'') from (A, B), proxy lambda = (x''', y''').
 k'' is the residual of the remaining equations (D for Psi; C, D for Theta) and lambda follows
@@ -48,7 +48,7 @@ from vehicle.kernels import airframe_params
 
 NIM_XTOL = 1e-12  # relative step tolerance of scipy's hybrd on the 4 unknowns
 RIM_DAMPING = 0.1  # units of d k''/d lambda; see _advance_lambda
-RIM_ALPHA = 100.0  # 1/s, convergence rate of k'' (eq 20): time constant 10 ms = 2.5 control periods
+RIM_ALPHA = 100.0  # 1/s, convergence rate of k'' (eq (20)): time constant 10 ms = 2.5 control periods
 RIM_RESEED = 20.0  # |k''| beyond which the proxy is re-seeded by a numerical solve (docs/controllers.md)
 
 # Hand-over between the inverses near a singular set (docs/controllers.md, "Hand-over"): when the
@@ -215,9 +215,9 @@ class DFL:
         self.internals = {"nim_nfev": float(sol.nfev), "nim_residual": float(np.abs(r).max())}
 
     def _solve_rim(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Fill zeta' = k'(xi, gamma, lambda) (eq 18).
+        """Fill zeta' = k'(xi, gamma, lambda) (eq (18)).
 
-        Returns k'' (eq 19), d_lambda k'', the Jacobian J of the equations at the solution and
+        Returns k'' (eq (19)), d_lambda k'', the Jacobian J of the equations at the solution and
         the inverse of their zeta' block. The explicit equations are affine in zeta' with a block
         that does not depend on zeta': one linear solve is exact (dfl_kernels.rim_solve)."""
         inv = self.inv
@@ -232,7 +232,7 @@ class DFL:
     def _advance_lambda(self, xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: np.ndarray,
                         k2: np.ndarray, dk_dlam: np.ndarray, J: np.ndarray,
                         Fa_inv: np.ndarray) -> None:
-        """Eq (21) over one hold interval. The Newton step uses the damped (Levenberg-Marquardt)
+        """eq (21) over one hold interval. The Newton step uses the damped (Levenberg-Marquardt)
         inverse of d k''/d lambda: the plain step of eq (21) where it is well conditioned, bounded
         where d k''/d lambda passes through zero (off the nominal path the Psi-inverse has singular
         points besides those of section III-F)."""
@@ -330,7 +330,7 @@ class DFL:
             raise SingularFlatMapError(f"{self.name}: the Psi-inverse is singular here") from exc
 
     def _input(self, t: float, xi: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Virtual input nu (eqs 13-14, errata E9) and the input u = Upsilon(chi, nu) (eq 15),
+        """Virtual input nu (eq (13) and eq (14), errata E9) and the input u = Upsilon(chi, nu) (eq (15)),
         clipped to the actuators' limits (the DFL commands, and RIM predicts with, what can be
         applied)."""
         ref = self.reference.sigma(t)

@@ -195,7 +195,7 @@ def conditioning(J: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> float:
 @njit(cache=True)
 def rim_solve(w: np.ndarray, lam: np.ndarray, spec: np.ndarray, prm: np.ndarray, k2: np.ndarray,
               dk: np.ndarray, J: np.ndarray, Fa_inv: np.ndarray) -> tuple[int, float]:
-    """Eq (18) into w (the proxy at ``lam_idx``, zeta' solved exactly from the explicit rows),
+    """eq (18) into w (the proxy at ``lam_idx``, zeta' solved exactly from the explicit rows),
     filling k'', d k''/d lambda, J at the solution and the inverse of the explicit block:
     (status, det of the explicit block)."""
     _, expl, expl_rows, lam_idx, k_rows, _, _ = _parts(spec)
@@ -224,8 +224,8 @@ def rim_solve(w: np.ndarray, lam: np.ndarray, spec: np.ndarray, prm: np.ndarray,
 @njit(cache=True)
 def input_jet(xi: np.ndarray, w: np.ndarray, ref_p: np.ndarray, ref_psi: np.ndarray, K: np.ndarray,
               k_psi0: float, k_psi1: float) -> tuple[np.ndarray, np.ndarray]:
-    """Eqs (13)-(14): the jet (p, p', p'', p''', nu) (5 x 3) and (psi, psi', nu_psi) on which
-    Upsilon gives the input (eq 15)."""
+    """eq (13) and eq (14): the jet (p, p', p'', p''', nu) (5 x 3) and (psi, psi', nu_psi) on which
+    Upsilon gives the input (eq (15))."""
     p = np.empty((5, 3))
     for j in range(3):
         p[0, j], p[1, j], p[2, j], p[3, j] = xi[j], w[j], w[9 + j], w[12 + j]
@@ -243,7 +243,7 @@ def input_jet(xi: np.ndarray, w: np.ndarray, ref_p: np.ndarray, ref_psi: np.ndar
 def feedback(xi: np.ndarray, w: np.ndarray, ref_p: np.ndarray, ref_psi: np.ndarray, K: np.ndarray,
              k_psi0: float, k_psi1: float, prm: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
              u: np.ndarray, nu: np.ndarray) -> int:
-    """Eqs (13)-(15): u (4) = Upsilon on the jet of ``input_jet``, clipped to the limits, and
+    """eq (13), eq (14) and eq (15): u (4) = Upsilon on the jet of ``input_jet``, clipped to the limits, and
     nu (3); a status >= FLAT where Upsilon is undefined there."""
     p, psi = input_jet(xi, w, ref_p, ref_psi, K, k_psi0, k_psi1)
     nu[:] = p[4]
@@ -260,7 +260,7 @@ def feedback(xi: np.ndarray, w: np.ndarray, ref_p: np.ndarray, ref_psi: np.ndarr
 
 @njit(cache=True)
 def gamma_rate(which: int, gamma: np.ndarray, nu: np.ndarray) -> np.ndarray:
-    """gamma' = Gamma nu (eq 22): Psi (x''', y''')' = (nu_x, nu_y); Theta (z'', z''')' = (z''', nu_z)."""
+    """gamma' = Gamma nu (eq (22)): Psi (x''', y''')' = (nu_x, nu_y); Theta (z'', z''')' = (z''', nu_z)."""
     if which == PSI:
         return nu[0:2].copy()
     return np.array([gamma[1], nu[2]])
@@ -280,7 +280,7 @@ def advance_lambda(xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: np.ndarray,
                    k2: np.ndarray, dk: np.ndarray, J: np.ndarray, Fa_inv: np.ndarray, lam: np.ndarray,
                    spec: np.ndarray, coef: np.ndarray, prm: np.ndarray,
                    lam_out: np.ndarray) -> tuple[int, float]:
-    """Eq (21) over one hold interval with the damped inverse of d k''/d lambda, the new lambda
+    """eq (21) over one hold interval with the damped inverse of d k''/d lambda, the new lambda
     into ``lam_out``; ``coef`` = (1 - exp(-alpha dt), dt, damping): (status, det of the damped
     normal matrix)."""
     which, expl, expl_rows, _, k_rows, rest, gamma_idx = _parts(spec)
@@ -461,7 +461,7 @@ def _projected_residual(w: np.ndarray, spec: np.ndarray,
 def advance_lambda_projected(xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: np.ndarray,
                              gamma: np.ndarray, k2: np.ndarray, lam: np.ndarray, spec: np.ndarray,
                              coef: np.ndarray, prm: np.ndarray, lam_out: np.ndarray) -> tuple[int, float]:
-    """Eq (21) for the Psi-inverse with the gamma projection: k'' predicted one hold interval
+    """eq (21) for the Psi-inverse with the gamma projection: k'' predicted one hold interval
     ahead with the proxy held (state by its model rate, p'' by the chain, gamma by nu, then the
     projection), the damped Newton step on the total d k''/d lambda so that k'' decays by
     exp(-alpha dt) per step; the new proxy into ``lam_out``: (status, det)."""

@@ -1,8 +1,8 @@
-"""The flat maps of the tailsitter, eqs (5)-(10): state Xi[sigma] and input Upsilon[sigma].
+"""The flat maps of the tailsitter, eq (5) to eq (10): state Xi[sigma] and input Upsilon[sigma].
 
-sigma = (x, y, z, psi) (eq 6). Both maps are analytic: the attitude and its time derivatives come
-from the closed-form eqs (7)-(8) differentiated exactly (``tools/gen_flat.py``), the rest from
-eqs (1)-(3) and (9). Where a map is undefined it raises ``SingularFlatMapError``.
+sigma = (x, y, z, psi) (eq (6)). Both maps are analytic: the attitude and its time derivatives come
+from the closed-form eq (7) and eq (8) differentiated exactly (``tools/gen_flat.py``), the rest from
+eq (1), eq (2), eq (3) and eq (9). Where a map is undefined it raises ``SingularFlatMapError``.
 """
 
 from __future__ import annotations
@@ -79,16 +79,16 @@ def _run(kernel, s: FlatOutput, af: Airframe, out: np.ndarray) -> np.ndarray:
 
 
 def attitude_jet(s: FlatOutput, af: Airframe) -> AttitudeJet:
-    """Attitude and its first two derivatives from sigma up to p'''' and psi'' (eqs 7, 8)."""
+    """Attitude and its first two derivatives from sigma up to p'''' and psi'' (eq (7) and eq (8))."""
     q, dq, ddq = _run(k.attitude_jet, s, af, np.empty((3, 3)))
     return AttitudeJet(q, dq, ddq)
 
 
 def flat_state(s: FlatOutput, af: Airframe) -> np.ndarray:
-    """Xi[sigma] (eq 10): the 12-state xi = (p, q, v, omega''') from p..p''' and psi, psi'."""
+    """Xi[sigma] (eq (10)): the 12-state xi = (p, q, v, omega''') from p..p''' and psi, psi'."""
     return _run(k.flat_state, s, af, np.empty(12))
 
 
 def flat_input(s: FlatOutput, af: Airframe) -> np.ndarray:
-    """Upsilon[sigma] (eqs 8b, 9): u = (T1, T2, delta1, delta2) from p'..p'''' and psi..psi''."""
+    """Upsilon[sigma] (eq (8b) and eq (9)): u = (T1, T2, delta1, delta2) from p'..p'''' and psi..psi''."""
     return _run(k.flat_input, s, af, np.empty(4))

@@ -1,9 +1,9 @@
-"""Compiled (numba) kernels of the flat maps, eqs (5)-(10): Xi[sigma], Upsilon[sigma] and the attitude
+"""Compiled (numba) kernels of the flat maps, eq (5) to eq (10): Xi[sigma], Upsilon[sigma] and the attitude
 jet, on sigma given as the arrays ``p`` (5 x 3) and ``psi`` (3,) of ``FlatOutput``.
 
 Same IEEE operations as the plain-Python formulas (no fastmath). Where a map is undefined a kernel
 returns a status code (``controller.flat`` raises ``SingularFlatMapError`` with the details); a
-division by zero inside the generated eqs (7)-(8) raises ZeroDivisionError as in Python.
+division by zero inside the generated eq (7) and eq (8) raises ZeroDivisionError as in Python.
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ SPEED_EPS = 1e-9
 
 # Status codes.
 OK = 0
-FORCE = 1  # f'_z = 0 (eq 7)
-SPEED = 2  # |v| = 0 (eq 8 rates)
-THETA = 3  # theta not finite (eq 8)
-AIRFLOW = 4  # v'''_x |v| = 0 (eq 9)
+FORCE = 1  # f'_z = 0 (eq (7))
+SPEED = 2  # |v| = 0 (eq (8) rates)
+THETA = 3  # theta not finite (eq (8))
+AIRFLOW = 4  # v'''_x |v| = 0 (eq (9))
 OVERFLOW = 5  # finite sigma, non-finite result (where Python's float ** raises OverflowError)
 
 
@@ -48,7 +48,7 @@ def _still(vx: float, vy: float, vz: float) -> bool:
 
 @njit(cache=True)
 def _defined(p: np.ndarray, prm: np.ndarray) -> tuple[int, float]:
-    """(OK, sign(f'_z)) where eqs (7)-(8) are defined at sigma, else (FORCE or SPEED, 0)."""
+    """(OK, sign(f'_z)) where eq (7) and eq (8) are defined at sigma, else (FORCE or SPEED, 0)."""
     sgn = _sign_fz(p[2, 2], prm)
     if sgn == 0.0:
         return FORCE, 0.0
@@ -87,7 +87,7 @@ def attitude_jet(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarra
 
 @njit(cache=True)
 def flat_state(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray) -> int:
-    """out (12,) = Xi[sigma] (eq 10) from p..p''' and psi, psi'."""
+    """out (12,) = Xi[sigma] (eq (10)) from p..p''' and psi, psi'."""
     vx, vy, vz = p[1, 0], p[1, 1], p[1, 2]
     ax, ay, az = p[2, 0], p[2, 1], p[2, 2]
     status, sgn = _defined(p, prm)
@@ -111,7 +111,7 @@ def flat_state(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray)
 
 @njit(cache=True)
 def flat_input(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray) -> int:
-    """out (4,) = Upsilon[sigma] (eqs 8b, 9) from p'..p'''' and psi..psi''; on AIRFLOW, out[0] is
+    """out (4,) = Upsilon[sigma] (eq (8b) and eq (9)) from p'..p'''' and psi..psi''; on AIRFLOW, out[0] is
     v'''_x |v|."""
     jet = np.empty((3, 3))
     status = attitude_jet(p, psi, prm, jet)
@@ -126,7 +126,7 @@ def flat_input(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray)
     tx = Ixx * dwx + (Izz - Iyy) * wy * wz
     ty = Iyy * dwy + (Ixx - Izz) * wz * wx
     tz = Izz * dwz + (Iyy - Ixx) * wx * wy
-    # Body-frame force and velocity: first column of R (eq 8b: T = f'''_x + k_D v'''_x |v|).
+    # Body-frame force and velocity: first column of R (eq (8b): T = f'''_x + k_D v'''_x |v|).
     vx, vy, vz = p[1, 0], p[1, 1], p[1, 2]
     ax, ay, az = p[2, 0], p[2, 1], p[2, 2]
     r = rotation_rows_jit(psi[0], phi, theta)
@@ -138,7 +138,7 @@ def flat_input(p: np.ndarray, psi: np.ndarray, prm: np.ndarray, out: np.ndarray)
     if abs(q) < AIRFLOW_EPS:
         out[0] = q
         return AIRFLOW
-    # Eq (9).
+    # eq (9).
     dT = (prm[K3] / prm[K1] * tx - tz) / (2.0 * prm[L])
     d1 = (ty / prm[K2] - tx / prm[K1]) / (2.0 * q)
     d2 = (tx / prm[K1] + ty / prm[K2]) / (2.0 * q)

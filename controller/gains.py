@@ -53,7 +53,7 @@ def critically_damped(T: float, dt: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class DFLGains:
-    """K_i of the virtual inputs nu (eq 13, errata E9): one row per flat coordinate."""
+    """K_i of the virtual inputs nu (eq (13), errata E9): one row per flat coordinate."""
 
     xy: np.ndarray  # (4,) on (d, d', d'', d''') for x and for y
     z: np.ndarray  # (4,)

@@ -108,7 +108,7 @@ def singular_point(name: str, reference: Reference, airframe: Airframe, t_start:
                    t_end: float, step: float = 0.05) -> tuple[float, str] | None:
     """The first time in [t_start, t_end] where ``name``'s inverse is singular on ``reference``.
 
-    Evaluates the controller's inverse (eqs 11, 12: the 4 x 4 block of the affine equations in
+    Evaluates the controller's inverse (eq (11) and eq (12): the 4 x 4 block of the affine equations in
     its unknowns, on the reference's own flat state) every ``step`` s. Returns (t, reason), or
     None when the inverse is regular throughout (always None for open-loop and csfl).
     """

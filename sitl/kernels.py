@@ -1,5 +1,5 @@
-"""Compiled (numba) RK4 hold of the plant: eqs (1)-(3) (``vehicle.kernels.xi_dot_into``) integrated
-with the input held, clipped to the airframe's limits. Status codes as in ``vehicle.kernels``."""
+"""Compiled (numba) RK4 hold of the plant: eq (1), eq (2) and eq (3) (``vehicle.kernels.xi_dot_into``)
+integrated with the input held, clipped to the airframe's limits. Status codes as in ``vehicle.kernels``."""
 
 from __future__ import annotations
 

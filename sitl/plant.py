@@ -1,4 +1,4 @@
-"""Fixed-step RK4 plant: inputs held between control updates, actuator limits, eq-28 input noise."""
+"""Fixed-step RK4 plant: inputs held between control updates, actuator limits, eq (28) input noise."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ class Plant:
     """The simulated tailsitter. ``step(u, dt)`` holds ``u`` for ``dt`` seconds of RK4 physics.
 
     The applied input is ``clip(u + d_upsilon)`` with d_upsilon drawn once per call from the
-    uncertainty model (eq 28) and the clip from the airframe's limits; clipped calls are counted
+    uncertainty model (eq (28)) and the clip from the airframe's limits; clipped calls are counted
     per channel in ``saturated``. Bad input (NaN, infinity, wrong shape) raises before anything
     changes; a step whose result is not finite raises and leaves the last good state in place.
     """

@@ -1,4 +1,4 @@
-"""CSFL (appendix B): exact at the reference, tracking noise-free, convergence from the eq-28 bias,
+"""CSFL (appendix B): exact at the reference, tracking noise-free, convergence from the eq (28) bias,
 the documented loop dynamics, and clean behaviour at the singular points."""
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def test_gains_are_critically_damped() -> None:
 @pytest.mark.parametrize("path", sorted(PATHS))
 def test_input_on_the_reference_is_the_flat_input(path: str) -> None:
     """On the reference state every correction vanishes: the law gives u = Upsilon[sigma_d]
-    (eq 10). (The law itself: make_controller adds the registry's hold compensation.)"""
+    (eq (10)). (The law itself: make_controller adds the registry's hold compensation.)"""
     ref = get_path(path)
     ctrl = CSFL(ref, AF, 250.0)
     for t in np.linspace(0.0, 10.0, 7):
@@ -158,7 +158,7 @@ def test_singular_points_give_finite_bounded_inputs() -> None:
     u = ctrl.step(1.0, xi)
     assert np.all(np.isfinite(u)) and ctrl.saturations["airflow"] == 1
     # Free fall commanded at rest: with v = 0, p''_c = p''_d + K_p1 v_d - K_p0 dp = -g e_z for
-    # dp = p''_d + 2 v_d + g e_z, so f_c = 0 and a = 0 (eqs 7 and 8 both undefined).
+    # dp = p''_d + 2 v_d + g e_z, so f_c = 0 and a = 0 (eq (7) and eq (8) both undefined).
     xi = xi_d.copy()
     xi[6:9] = 0.0
     xi[0:3] += s.p[2] + 2.0 * s.p[1] + np.array([0.0, 0.0, AF.g])

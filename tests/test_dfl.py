@@ -108,7 +108,7 @@ def test_converges_from_the_eq28_bias(path, name, seed):
 @pytest.mark.parametrize(("path", "name"), [("ascending-turn", "psi-dfl-rim"),
                                             ("take-off", "theta-dfl-rim")])
 def test_rim_constraint_decays_like_exp_minus_alpha_t(path, name):
-    """Eq (27): started with a wrong proxy lambda, k'' decays as exp(-alpha t)."""
+    """eq (27): started with a wrong proxy lambda, k'' decays as exp(-alpha t)."""
     ref = get_path(path)
     ctrl = make_controller(name, ref, AF, 250)
     law = ctrl.inner

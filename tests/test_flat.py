@@ -1,4 +1,5 @@
-"""The flat maps agree with the plant: eqs (1)-(3) driven by Upsilon[sigma_d] reproduce Xi[sigma_d]."""
+"""The flat maps agree with the plant: eq (1), eq (2) and eq (3) driven by Upsilon[sigma_d] reproduce
+Xi[sigma_d]."""
 
 import subprocess
 import sys

@@ -55,7 +55,7 @@ def test_generated_functions_match_their_python_bodies(name):
 
 
 def _flat_input_reference(s: FlatOutput) -> np.ndarray:
-    """Upsilon[sigma] in plain Python (eqs 8b, 9), from the generated eqs (7)-(8)."""
+    """Upsilon[sigma] in plain Python (eq (8b) and eq (9)), from the generated eq (7) and eq (8)."""
     (vx, vy, vz), (ax, ay, az), (jx, jy, jz), (sx, sy, sz) = (s.p[k].tolist() for k in range(1, 5))
     psi, dpsi, ddpsi = s.psi.tolist()
     sgn = 1.0 if az + AF.g > 0 else -1.0

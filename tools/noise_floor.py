@@ -1,7 +1,7 @@
 """Predicted stationary position error of the DFLs under the eq (28) input noise, linearised.
 
 At a few instants of a path, on the reference: the input noise of one control period (std of
-eq 28, split into common thrust, differential thrust, common and differential elevon) moves the
+eq (28), split into common thrust, differential thrust, common and differential elevon) moves the
 state by g_u dt d_upsilon; the inverse maps that state change into the Brunovsky state chi =
 (p, p', p'', p''') it feeds back (d chi / d xi by central differences of the inverse, gamma
 held, with and without the Psi-inverse's gamma projection); the discrete closed chains at the

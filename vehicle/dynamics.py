@@ -1,4 +1,4 @@
-"""The paper's 12-state tailsitter model, eqs (1)-(3), in the paper's frame (z up) and SI units.
+"""The paper's 12-state tailsitter model, eq (1), eq (2) and eq (3), in the paper's frame (z up) and SI units.
 
 State xi = (x, y, z, psi, phi, theta, vx, vy, vz, wx, wy, wz): position and velocity in the
 world frame, yaw-roll-pitch angles (R = rot_z(psi) rot_x(phi) rot_y(theta), errata C1) and the
@@ -49,7 +49,7 @@ def euler_accels(
 
 
 def xi_dot(xi: np.ndarray, u: np.ndarray, af: Airframe) -> np.ndarray:
-    """The state derivative g(xi, u) of eq (4): eqs (1), (2) and (3) (errata C3)."""
+    """The state derivative g(xi, u) of eq (4): eq (1), eq (2) and eq (3) (errata C3)."""
     xi = np.ascontiguousarray(xi, dtype=np.float64)
     u = np.ascontiguousarray(u, dtype=np.float64)
     if xi.shape != (12,) or u.shape != (4,):

@@ -1,5 +1,5 @@
-"""Compiled (numba) kernels of the model, eqs (1)-(3): the state derivative, the Euler-angle rates
-and the body-rate jet. Plain IEEE arithmetic (no fastmath), in the order of the Python
+"""Compiled (numba) kernels of the model, eq (1), eq (2) and eq (3): the state derivative, the Euler-angle
+rates and the body-rate jet. Plain IEEE arithmetic (no fastmath), in the order of the Python
 formulas, so results are deterministic and match the plain-Python bodies (``.py_func``).
 
 Kernels signal the model's singular points with status codes; the wrappers in
@@ -24,7 +24,7 @@ _FIELDS = ("m", "g", "kL", "kD", "k1", "k2", "k3", "l", "Ixx", "Iyy", "Izz")
 
 # Status codes.
 OK = 0
-GIMBAL_LOCK = 1  # cos(phi) = 0 (eq 1)
+GIMBAL_LOCK = 1  # cos(phi) = 0 (eq (1))
 DOMAIN = 2  # an angle is infinite: math.cos raises "math domain error" there
 NON_FINITE = 3  # the RK4 result is not finite
 
@@ -93,7 +93,7 @@ def xi_dot_into(xi: np.ndarray, u: np.ndarray, prm: np.ndarray, out: np.ndarray)
 
 @njit(cache=True)
 def euler_rates(phi: float, theta: float, wx: float, wy: float, wz: float) -> tuple[float, float, float]:
-    """(dpsi, dphi, dtheta) from omega''' (the inverse of eq 1); the caller checks cos(phi) != 0."""
+    """(dpsi, dphi, dtheta) from omega''' (the inverse of eq (1)); the caller checks cos(phi) != 0."""
     cph = cos(phi)
     cth, sth = cos(theta), sin(theta)
     dpsi = (-sth * wx + cth * wz) / cph

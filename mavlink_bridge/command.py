@@ -69,16 +69,16 @@ class CommandService:
 
     # -- handlers: each returns a MAV_RESULT ------------------------------------------------
     def arm_disarm(self, link: Link, p: list, now: float) -> int:
-        ap = self.ap
+        ap, nav = self.ap, self.ap.navigator
         if p[0] == 1.0:
-            reason = ap.arm_refusal(now)
+            reason = nav.arm_refusal(ap.hil.link_alive(now), ap.hil.xi is not None)
             if reason is not None:
                 ap.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Arming denied: {reason}")
                 return DENIED
-            ap.set_armed(True)
+            nav.set_armed(True)
             return ACCEPTED
         if p[0] == 0.0:
-            ap.set_armed(False)
+            nav.set_armed(False)
             return ACCEPTED
         return DENIED
 
@@ -88,20 +88,20 @@ class CommandService:
             self.ap.statustext(mavlink.MAV_SEVERITY_WARNING,
                                f"Mode {int(p[1])}/{int(p[2])} unknown: use Mission or Hold")
             return DENIED
-        return ACCEPTED if self.ap.set_mode(mode) else DENIED
+        return ACCEPTED if self.ap.navigator.set_mode(mode) else DENIED
 
     def mission_start(self, link: Link, p: list, now: float) -> int:
-        return ACCEPTED if self.ap.set_mode(MODE_MISSION) else DENIED
+        return ACCEPTED if self.ap.navigator.set_mode(MODE_MISSION) else DENIED
 
     def pause_continue(self, link: Link, p: list, now: float) -> int:
         """param1 0: pause (a loiter, mode Hold); 1: continue the mission (mode Mission)."""
         if p[0] not in (0.0, 1.0):
             self.ap.statustext(mavlink.MAV_SEVERITY_WARNING, f"Pause/continue: param1 {p[0]:g} is not 0 or 1")
             return DENIED
-        return ACCEPTED if self.ap.set_mode(MODE_MISSION if p[0] == 1.0 else MODE_HOLD) else DENIED
+        return ACCEPTED if self.ap.navigator.set_mode(MODE_MISSION if p[0] == 1.0 else MODE_HOLD) else DENIED
 
     def takeoff(self, link: Link, p: list, now: float) -> int:
-        reason = self.ap.takeoff(now)
+        reason = self.ap.navigator.takeoff(self.ap.hil.link_alive(now))
         if reason is not None:
             self.ap.statustext(mavlink.MAV_SEVERITY_ERROR, f"Takeoff denied: {reason}")
             return DENIED

@@ -15,15 +15,14 @@ from pymavlink.dialects.v20 import common as mavlink
 if TYPE_CHECKING:
     from mavlink_bridge.node import Autopilot
 
-MAV_TYPE_TAILSITTER_DUOROTOR = 19
-MAV_AUTOPILOT_GENERIC = 0
-MAV_STATE_STANDBY = 3
-MAV_STATE_ACTIVE = 4
-MAV_STATE_CRITICAL = 5
-MODE_FLAG_CUSTOM = 1
-MODE_FLAG_AUTO = 4
-MODE_FLAG_HIL = 32
-MODE_FLAG_ARMED = 128
+# MAV_TYPE 19: MAV_TYPE_VTOL_TAILSITTER_DUOROTOR in current MAVLink, MAV_TYPE_VTOL_DUOROTOR in older
+# pymavlink releases (the same number).
+MAV_TYPE_TAILSITTER_DUOROTOR = (getattr(mavlink, "MAV_TYPE_VTOL_TAILSITTER_DUOROTOR", None)
+                                or mavlink.MAV_TYPE_VTOL_DUOROTOR)
+MODE_FLAG_CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+MODE_FLAG_AUTO = mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+MODE_FLAG_HIL = mavlink.MAV_MODE_FLAG_HIL_ENABLED
+MODE_FLAG_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 # Our two modes and the numbers each tool uses for them.
 MODE_HOLD = "HOLD"
@@ -34,17 +33,18 @@ PERIOD = 1.0  # s
 
 def base_mode(ap: Autopilot) -> int:
     mode = MODE_FLAG_CUSTOM | MODE_FLAG_HIL
-    if ap.mode == MODE_MISSION:
+    if ap.navigator.mode == MODE_MISSION:
         mode |= MODE_FLAG_AUTO
-    if ap.armed:
+    if ap.navigator.armed:
         mode |= MODE_FLAG_ARMED
     return mode
 
 
 def system_status(ap: Autopilot, now: float) -> int:
-    if ap.armed and not ap.hil.link_alive(now):
-        return MAV_STATE_CRITICAL
-    return MAV_STATE_ACTIVE if ap.armed else MAV_STATE_STANDBY
+    armed = ap.navigator.armed
+    if armed and not ap.hil.link_alive(now):
+        return mavlink.MAV_STATE_CRITICAL
+    return mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
 
 
 class HeartbeatService:
@@ -55,8 +55,8 @@ class HeartbeatService:
     def message(self, now: float) -> mavlink.MAVLink_heartbeat_message:
         ap = self.ap
         return ap.mav.heartbeat_encode(
-            MAV_TYPE_TAILSITTER_DUOROTOR, MAV_AUTOPILOT_GENERIC, base_mode(ap),
-            CUSTOM_MODE[ap.mode], system_status(ap, now)
+            MAV_TYPE_TAILSITTER_DUOROTOR, mavlink.MAV_AUTOPILOT_GENERIC, base_mode(ap),
+            CUSTOM_MODE[ap.navigator.mode], system_status(ap, now)
         )
 
     def tick(self, now: float) -> None:

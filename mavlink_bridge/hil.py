@@ -5,6 +5,15 @@ the actuators are live (armed and the mission running: the launcher releases on 
 ``flags`` bit 0 (LOCKSTEP) in lockstep. A state repeated by the plant after a timeout is answered
 again from a cache (the controller is not stepped twice); a state older than the last one
 answered is ignored. Both are counted.
+
+Heading: the wire carries psi modulo a turn. The decoder unwraps it along the state stream
+itself: the first state (and the first after a plant restart) on the principal branch, each
+later one on the branch nearest the previous psi. At the release the navigator may shift that
+branch by whole turns, once (``rebranch``), to within half a turn of the reference's psi_d(0), so
+the controller's psi is consistent with its reference (``mavlink_bridge.navigator``).
+
+The decoded state -- ``xi`` (paper frame), its ``usec`` and the wire ``attitude`` quaternion -- is
+the one the telemetry service reports; nothing else reads the raw message.
 """
 
 from __future__ import annotations
@@ -16,14 +25,16 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavlink_bridge import wire
+from vehicle.frames import unwrap_angle
 
 if TYPE_CHECKING:
     from mavlink_bridge.node import Autopilot
 
-HIL_FLAG_LOCKSTEP = 1
-MODE_ARMED = 128
-MODE_CUSTOM = 1
-MODE_AUTO = 4
+HIL_FLAG_LOCKSTEP = mavlink.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
+MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+MODE_CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+MODE_AUTO = mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+HIL_TIMEOUT = 1.0  # s without a state: the plant link is down
 
 
 @dataclass
@@ -46,20 +57,21 @@ class HilService:
         self.stats = HilStats()
         self.last_usec: int | None = None
         self.last_answer: bytes | None = None
-        self.last_msg = None  # the last HIL_STATE_QUATERNION
-        self.xi: np.ndarray | None = None
+        self.xi: np.ndarray | None = None  # the last good state, decoded
+        self.usec: int | None = None  # its time_usec
+        self.attitude: tuple[float, float, float, float] | None = None  # its wire quaternion (w, x, y, z)
         self.last_wall = float("-inf")  # wall time of the last state (link health)
-        self._psi_hint: float | None = None
+        self._psi = 0.0  # the branch hint: the last good psi (0: the principal branch)
 
     def handle(self, msg: object, now: float) -> None:
-        ap = self.ap
+        ap, nav = self.ap, self.ap.navigator
         usec = msg.time_usec  # type: ignore[attr-defined]
         self.stats.states += 1
         self.last_wall = now
         if usec == 0 and self.last_usec:  # a new plant process (its clock starts at 0)
             self.stats.plant_restarts += 1
-            self.last_usec, self.last_answer, self._psi_hint = None, None, None
-            ap.plant_restarted()
+            self.last_usec, self.last_answer, self._psi = None, None, 0.0
+            nav.plant_restarted()
         if self.last_usec is not None and usec <= self.last_usec:
             if usec == self.last_usec and self.last_answer is not None:
                 self.stats.duplicates += 1
@@ -67,10 +79,8 @@ class HilService:
             else:
                 self.stats.stale += 1
             return
-        if self._psi_hint is None:
-            self._psi_hint = ap.psi_hint()
         try:
-            xi = wire.hil_to_state(msg, ap.home, self._psi_hint)
+            xi = wire.hil_to_state(msg, ap.home, self._psi)
             problem = None if np.all(np.isfinite(xi)) else "is not finite"
         except ValueError as exc:  # e.g. a zero or NaN quaternion
             problem = f"is not valid ({exc})"
@@ -78,13 +88,14 @@ class HilService:
             self.stats.bad_states += 1
             if self.stats.bad_states == 1:
                 ap.statustext(mavlink.MAV_SEVERITY_WARNING, f"HIL state {problem}: input held")
-            u = ap.flight.u if ap.live and ap.flight is not None else None
+            u = nav.flight.u if nav.live and nav.flight is not None else None
             self.last_usec = usec
         else:
-            self._psi_hint = float(xi[3])
-            self.last_msg, self.xi, self.last_usec = msg, xi, usec
-            u = ap.control(usec, xi)
-        mode = MODE_CUSTOM | (MODE_AUTO if ap.in_mission else 0) | (MODE_ARMED if u is not None else 0)
+            self._psi = float(xi[3])
+            self.xi, self.usec, self.last_usec = xi, usec, usec
+            self.attitude = tuple(float(c) for c in msg.attitude_quaternion)  # type: ignore[attr-defined]
+            u = nav.control(usec, xi)
+        mode = MODE_CUSTOM | (MODE_AUTO if nav.in_mission else 0) | (MODE_ARMED if u is not None else 0)
         controls = wire.input_to_controls(u if u is not None else np.zeros(4), ap.controller_airframe)
         flags = 0 if ap.realtime else HIL_FLAG_LOCKSTEP
         out = ap.hil_link.mav.hil_actuator_controls_encode(usec, controls, mode, flags)
@@ -92,5 +103,18 @@ class HilService:
         ap.hil_link.send_bytes(self.last_answer)
         self.stats.answered += 1
 
-    def link_alive(self, now: float, timeout: float = 1.0) -> bool:
+    def rebranch(self, target_psi: float) -> float:
+        """Shift the heading branch by whole turns so that psi is within half a turn of
+        ``target_psi`` (the state ``xi`` and the following decodes with it); the new psi."""
+        if self.xi is None:
+            return target_psi
+        psi = unwrap_angle(float(self.xi[3]), target_psi)
+        if psi != self.xi[3]:
+            self.xi = self.xi.copy()
+            self.xi[3] = psi
+            self._psi = psi
+        return psi
+
+    def link_alive(self, now: float, timeout: float = HIL_TIMEOUT) -> bool:
+        """Whether a state arrived within ``timeout`` s of wall time (else the plant link is down)."""
         return now - self.last_wall < timeout

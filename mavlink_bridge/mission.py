@@ -11,8 +11,8 @@
 
 Sequence numbers follow PX4 (and MAVSDK): item 0 is the first waypoint, home is not an item
 (except an item 0 that is the home position itself, as MAVProxy's ``wp load`` sends it: it is
-kept, and not flown; ``Autopilot.home_item``). A mission uploaded in flight replaces the one
-being flown at once (``Autopilot.check_mission`` builds it from the current reference state, and
+kept, and not flown; ``Navigator.home_item``). A mission uploaded in flight replaces the one
+being flown at once (``Navigator.check_mission`` builds it from the current reference state, and
 a mission that cannot be flown from there is rejected, the old one kept).
 """
 
@@ -205,7 +205,7 @@ class MissionService:
         items = tuple(up.items)
         try:
             check_sequence(items)
-            self.ap.check_mission(items)
+            self.ap.navigator.check_mission(items)
         except MissionError as exc:
             self._reject(link, msg, _error_code(exc), str(exc))
             return
@@ -223,7 +223,7 @@ class MissionService:
     def _commit(self, items: tuple[MissionItem, ...]) -> None:
         self.items = items
         self.current = 0
-        self.ap.mission_changed()
+        self.ap.navigator.mission_changed()
 
     def tick(self, now: float) -> None:
         for key, up in list(self.uploads.items()):
@@ -248,8 +248,8 @@ class MissionService:
             return False
         before = self.current
         self.current = seq
-        if not self.ap.current_changed(seq):
+        if not self.ap.navigator.current_changed(seq):
             self.current = before
             return False
-        self.ap.send_mission_current()
+        self.ap.navigator.send_mission_current()
         return True

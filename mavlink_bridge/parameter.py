@@ -44,7 +44,7 @@ class ParameterService:
         p = self.params.get(name)
         if p is None:
             return f"unknown parameter {name}"
-        if self.ap.armed:
+        if self.ap.navigator.armed:
             return f"{name} not changed: disarm first (parameters take effect while disarmed)"
         if not math.isfinite(value) or not p.lo <= value <= p.hi:
             return f"{name} = {value:g} is outside [{p.lo:g}, {p.hi:g}]"

@@ -1,8 +1,9 @@
 """The telemetry microservice: streamed messages at configurable rates (wall time), on request.
 
 Rates come from the SR_* parameters and from MAV_CMD_SET_MESSAGE_INTERVAL; MAV_CMD_REQUEST_MESSAGE
-sends one message now. Everything is built from the last HIL_STATE_QUATERNION (already in MAVLink
-conventions) and from the reference (through ``mavlink_bridge.wire``).
+sends one message now. Everything is built from the one decoded plant state of the HIL service
+(``xi`` in the paper's frame, its time and wire attitude quaternion; positions back to latitude and
+longitude about the home) and from the reference (through ``mavlink_bridge.wire``).
 """
 
 from __future__ import annotations
@@ -12,13 +13,17 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from vehicle.geodesy import geodetic_to_ned
+from vehicle.frames import enu_to_ned, flu_to_frd, mavlink_euler
+from vehicle.geodesy import ned_to_geodetic
 
 if TYPE_CHECKING:
     from mavlink_bridge.node import Autopilot
 
-# Sensor bits (MAV_SYS_STATUS_SENSOR): gyro, accel, mag, abs pressure, GPS, AHRS, prearm check.
-SENSORS = 1 | 2 | 4 | 8 | 32 | 0x200000 | 0x10000000
+SENSORS = (  # reported present, enabled and (with plant states) healthy
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+)
 CAPABILITIES = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
     | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -41,15 +46,6 @@ STREAMS = {
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: "SR_MIS_HZ",
 }
 REQUESTABLE = set(STREAMS) | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_HEARTBEAT}
-
-
-def quaternion_to_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
-    """MAVLink roll, pitch, yaw (ZYX) of a (w, x, y, z) quaternion."""
-    w, x, y, z = q
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 class TelemetryService:
@@ -90,7 +86,6 @@ class TelemetryService:
     # -- builders ---------------------------------------------------------------------------
     def build(self, msg_id: int, now: float) -> mavlink.MAVLink_message | None:
         ap, mav = self.ap, self.ap.mav
-        hil = ap.hil.last_msg
         boot_ms = ap.boot_ms(now)
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return mav.autopilot_version_encode(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8,
@@ -107,44 +102,53 @@ class TelemetryService:
             errors = min(65535, ap.bad_packets())  # malformed packets received, all links
             return mav.sys_status_encode(SENSORS, SENSORS, health, 0, 12600, -1, -1, 0, errors, 0, 0, 0, 0)
         if msg_id == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
-            seq, total, state, in_mission = ap.mission_progress()
-            return mav.mission_current_encode(seq, total, state, in_mission)
+            return mav.mission_current_encode(*ap.navigator.mission_progress())
         if msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            landed = mavlink.MAV_LANDED_STATE_IN_AIR if ap.released else mavlink.MAV_LANDED_STATE_ON_GROUND
-            vtol = mavlink.MAV_VTOL_STATE_MC
-            if hil is not None:
-                _, pitch, _ = quaternion_to_euler(tuple(hil.attitude_quaternion))
-                fw = abs(pitch) < math.radians(45)
-                vtol = mavlink.MAV_VTOL_STATE_FW if fw else mavlink.MAV_VTOL_STATE_MC
-            return mav.extended_sys_state_encode(vtol, landed)
+            return self._extended_sys_state()
         if msg_id == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
             sp = ap.setpoint()
             if sp is None:
                 return None
             return mav.position_target_local_ned_encode(boot_ms, mavlink.MAV_FRAME_LOCAL_NED, 0, **sp)
-        if hil is None:
+        if ap.hil.xi is None:
             return None
-        q = tuple(hil.attitude_quaternion)
+        return self._state_message(msg_id, boot_ms)
+
+    def _extended_sys_state(self) -> mavlink.MAVLink_message:
+        ap = self.ap
+        landed = (mavlink.MAV_LANDED_STATE_IN_AIR if ap.navigator.released
+                  else mavlink.MAV_LANDED_STATE_ON_GROUND)
+        vtol = mavlink.MAV_VTOL_STATE_MC
+        if ap.hil.attitude is not None:
+            _, pitch, _ = mavlink_euler(ap.hil.attitude)
+            vtol = mavlink.MAV_VTOL_STATE_FW if abs(pitch) < math.radians(45) else mavlink.MAV_VTOL_STATE_MC
+        return ap.mav.extended_sys_state_encode(vtol, landed)
+
+    def _state_message(self, msg_id: int, boot_ms: int) -> mavlink.MAVLink_message | None:
+        """The messages of the plant state: attitude, local and global position, GPS."""
+        hil, mav = self.ap.hil, self.ap.mav
+        xi, q = hil.xi, hil.attitude
+        rates = flu_to_frd(xi[9:12])  # (p, q, r)
         if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE:
-            r, p, y = quaternion_to_euler(q)
-            return mav.attitude_encode(boot_ms, r, p, y, hil.rollspeed, hil.pitchspeed, hil.yawspeed)
+            return mav.attitude_encode(boot_ms, *mavlink_euler(q), *rates)
         if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            return mav.attitude_quaternion_encode(boot_ms, *q, hil.rollspeed, hil.pitchspeed, hil.yawspeed)
-        north, east, down = geodetic_to_ned(hil.lat * 1e-7, hil.lon * 1e-7, hil.alt * 1e-3, ap.home)
-        speed = math.hypot(hil.vx, hil.vy)  # cm/s
-        cog = math.degrees(math.atan2(hil.vy, hil.vx)) % 360.0
+            return mav.attitude_quaternion_encode(boot_ms, *q, *rates)
+        north, east, down = enu_to_ned(xi[0:3])
+        vn, ve, vd = enu_to_ned(xi[6:9])
         if msg_id == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return mav.local_position_ned_encode(boot_ms, north, east, down,
-                                                 hil.vx * 0.01, hil.vy * 0.01, hil.vz * 0.01)
+            return mav.local_position_ned_encode(boot_ms, north, east, down, vn, ve, vd)
+        lat, lon, alt = ned_to_geodetic(north, east, down, self.ap.home)
+        lat_e7, lon_e7, alt_mm = round(lat * 1e7), round(lon * 1e7), round(alt * 1000)
+        vx, vy, vz = round(vn * 100), round(ve * 100), round(vd * 100)  # cm/s
         if msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            _, _, yaw = quaternion_to_euler(q)
-            hdg = round(math.degrees(yaw) % 360.0 * 100) % 36000
-            return mav.global_position_int_encode(boot_ms, hil.lat, hil.lon, hil.alt, round(-down * 1000),
-                                                  hil.vx, hil.vy, hil.vz, hdg)
+            hdg = round(math.degrees(mavlink_euler(q)[2]) % 360.0 * 100) % 36000
+            return mav.global_position_int_encode(boot_ms, lat_e7, lon_e7, alt_mm, round(-down * 1000),
+                                                  vx, vy, vz, hdg)
         if msg_id == mavlink.MAVLINK_MSG_ID_GPS_RAW_INT:
-            return mav.gps_raw_int_encode(hil.time_usec, mavlink.GPS_FIX_TYPE_3D_FIX, hil.lat, hil.lon,
-                                          hil.alt, 100, 100, min(65534, round(speed)),
-                                          round(cog * 100) % 36000, 12)
+            speed = math.hypot(vx, vy)  # cm/s
+            cog = math.degrees(math.atan2(vy, vx)) % 360.0
+            return mav.gps_raw_int_encode(hil.usec, mavlink.GPS_FIX_TYPE_3D_FIX, lat_e7, lon_e7, alt_mm,
+                                          100, 100, min(65534, round(speed)), round(cog * 100) % 36000, 12)
         return None
 
     def send_now(self, msg_id: int, now: float, link=None) -> bool:

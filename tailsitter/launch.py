@@ -189,20 +189,28 @@ def _check_rate(rate: float) -> None:
 # -- controller ----------------------------------------------------------------------------------
 def cmd_controller(args: argparse.Namespace) -> int:
     from mavlink_bridge.node import Autopilot, AutopilotConfig, run_autopilot
+    from tailsitter.flightlog import FlightLog
 
     cfg = AutopilotConfig(
         airframe=load_airframe(args.airframe), controller=args.controller, path=args.path,
         control_rate=args.rate, home=args.home or Home(), hil_url=args.hil_url,
         gcs_urls=(args.gcs_url, args.api_url), realtime=args.realtime, duration=args.duration,
-        mission_timeout=args.mission_timeout, log=args.log, tlog=args.tlog,
+        mission_timeout=args.mission_timeout, tlog=args.tlog,
     )
     for opt, path in (("--log", args.log), ("--tlog", args.tlog)):
         if path is not None and not path.parent.is_dir():
             raise UsageError(f"{opt} {path}: folder {path.parent} does not exist")
     _check_rate(args.rate)
+    log = None
+    if args.log is not None:
+        log = FlightLog(args.log, metadata={"process": "tailsitter controller", "controller": cfg.controller,
+                                            "path": cfg.path or ""})
     try:
-        ap = Autopilot(cfg)
+        ap = Autopilot(cfg, log)
     except LinkError as exc:
+        if log is not None:  # no flight: no log left behind
+            log.close()
+            args.log.unlink(missing_ok=True)
         raise UsageError(str(exc)) from None
     return run_autopilot(ap, args.stats)
 

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 from math import cos, sin, sqrt
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -193,6 +194,27 @@ def test_cold_cache_compiles_in_parallel_processes(tmp_path):
     assert all(p.returncode == 0 for p in procs), [e for _, e in outs]
     assert len({o for o, _ in outs}) == 1
     assert any((tmp_path / "cache").rglob("*.nbc"))
+    # The warm-cache check finds what numba wrote under NUMBA_CACHE_DIR (numba nests it in folders
+    # named after each source's directory), and nothing in an empty cache folder.
+    compiled = ("controller/flat_kernels.py", "vehicle/kernels.py", "sitl/kernels.py")  # by _CHILD
+    check = f"import vehicle.jit as j; print(j.cache_warm({compiled!r}))"
+    for folder, want in ((tmp_path / "cache", "True"), (tmp_path / "empty", "False")):
+        r = subprocess.run([sys.executable, "-c", check], env={**os.environ, "NUMBA_CACHE_DIR": str(folder)},
+                           capture_output=True, text=True, check=True)
+        assert r.stdout.strip() == want, (folder, r.stderr)
+
+
+def test_cache_check_without_numba_cache_dir():
+    """Beside the sources (the default): warm once this suite has imported the kernels."""
+    from vehicle.jit import KERNEL_SOURCES, cache_folder, cache_warm
+
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    r = subprocess.run([sys.executable, "-c", "import vehicle.jit as j; print(j.cache_warm())"], env=env,
+                       capture_output=True, text=True, check=True)
+    if "NUMBA_CACHE_DIR" not in os.environ:
+        assert r.stdout.strip() == str(cache_warm()) == "True"
+    root = Path(__file__).resolve().parents[1]
+    assert cache_folder(root / KERNEL_SOURCES[0]) == root / "controller" / "__pycache__"
 
 
 def test_caches_are_dropped_when_a_kernel_source_changes(tmp_path):
@@ -202,11 +224,15 @@ def test_caches_are_dropped_when_a_kernel_source_changes(tmp_path):
     import subprocess
     import sys
 
-    fake = tmp_path / "work" / "controller" / "__pycache__"
+    code = ("import vehicle.jit as k, pathlib; print(k.cache_folder(pathlib.Path(k.__file__).parents[1]"
+            " / 'controller' / 'dfl_kernels.py'))")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    fake = Path(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                               check=True).stdout.strip())
+    assert fake.parent == tmp_path and fake.name.startswith("controller_")
     fake.mkdir(parents=True)
     names = ["dfl_kernels.advance_lambda-300.py311.nbi", "dfl_kernels.advance_lambda-300.py311.0.nbc",
              "flat_kernels.flat_input-90.py311.nbi", "unrelated.f-1.py311.nbi"]
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
     code = "import vehicle.jit as k; k._drop_stale_caches()"
 
     def run() -> set[str]:

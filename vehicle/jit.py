@@ -16,7 +16,7 @@ import os
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -136,12 +136,9 @@ def _drop_stale_caches() -> None:
             return
     except OSError:
         pass
-    env = os.environ.get("NUMBA_CACHE_DIR")
     for rel in KERNEL_SOURCES:
-        stem = Path(rel).stem
-        folder = Path(env) if env else root / Path(rel).parent / "__pycache__"
-        pattern = f"**/{stem}.*.nb[ic]" if env else f"{stem}.*.nb[ic]"
-        for f in folder.glob(pattern):
+        folder = cache_folder(root / rel)
+        for f in folder.glob(f"{Path(rel).stem}.*.nb[ic]"):
             try:
                 f.unlink()
             except OSError:
@@ -153,32 +150,24 @@ def _drop_stale_caches() -> None:
         pass
 
 
-# The modules whose import compiles every kernel a plant or controller process needs.
-KERNEL_MODULES = ("sitl.plant", "controller.flat", "controller.dfl")
-
-
-def warm(log: Callable[[str], None] | None = None) -> float:
-    """Import (and so compile, or load from the cache) every kernel in this process before child
-    processes start: a cold compile takes about 30 s, longer than a ground station waits for a
-    heartbeat. Says so through ``log`` when the cache is cold; returns the wall time, s."""
-    import importlib
-    import sys
-
-    start = time.monotonic()
-    if log is not None and not all(m in sys.modules for m in KERNEL_MODULES) and not _cache_warm():
-        log("compiling the numba kernels into their cache (first run only, about 30 s)")
-    for name in KERNEL_MODULES:
-        importlib.import_module(name)
-    return time.monotonic() - start
-
-
-def _cache_warm() -> bool:
-    """Whether numba's cache holds index files for the kernel modules (a cheap guess)."""
-    root = Path(__file__).resolve().parents[1]
+def cache_folder(source: Path) -> Path:
+    """The folder where numba caches the kernels defined in ``source``, by numba's own rule: beside
+    it in ``__pycache__``, or under NUMBA_CACHE_DIR in a subfolder named after its directory."""
     env = os.environ.get("NUMBA_CACHE_DIR")
-    for pkg, stem in (("vehicle", "kernels"), ("sitl", "kernels"), ("controller", "dfl_kernels"),
-                      ("controller", "flat_kernels")):
-        folder = Path(env) if env else root / pkg / "__pycache__"
-        if not any(folder.glob(f"{stem}.*.nbi")):
+    if not env:
+        return source.parent / "__pycache__"
+    from numba.core.caching import _CacheLocator
+
+    return Path(env) / _CacheLocator.get_suitable_cache_subpath(str(source))
+
+
+def cache_warm(sources: Sequence[str] = KERNEL_SOURCES) -> bool:
+    """Whether numba's cache holds an index for every kernel source (a cheap guess that a start
+    loads the kernels instead of compiling them; the digest check may still drop them)."""
+    root = Path(__file__).resolve().parents[1]
+    for rel in sources:
+        if rel == "vehicle/jit.py":  # no kernels of its own
+            continue
+        if not any(cache_folder(root / rel).glob(f"{Path(rel).stem}.*.nbi")):
             return False
     return True

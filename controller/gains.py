@@ -8,10 +8,15 @@ design has a pole near -1000 rad/s that explicit integration at 250-500 Hz turns
 ERRATA, "A numerical hazard"). So each loop is designed on its exact zero-order-hold model at the
 control period dt:
 
-* x, y, z: ``control.dlqr`` with the paper's weights scaled by dt (Q dt, R dt), the discrete
+* x, y, z: discrete LQR with the paper's weights scaled by dt (Q dt, R dt), the discrete
   counterpart of the continuous cost integral;
-* psi: discrete pole placement (``control.acker``) at z = exp(-dt / T_psi), the image of the
+* psi: discrete pole placement (Ackermann's formula) at z = exp(-dt / T_psi), the image of the
   continuous critically damped double pole -1/T_psi.
+
+The designs use scipy only (``scipy.signal.cont2discrete``, ``scipy.linalg.solve_discrete_are``),
+written as python-control's ``c2d``, ``dlqr`` and ``acker`` compute them, so the gains are the
+same to the bit (tests/test_gains.py checks them against python-control, the reference). That
+keeps python-control, and the matplotlib it imports, off the start path of the SITL processes.
 """
 
 from __future__ import annotations
@@ -19,8 +24,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from math import exp
 
-import control
 import numpy as np
+from scipy.linalg import solve, solve_discrete_are
+from scipy.signal import cont2discrete
 
 Q_XY = 1e3
 Q_Z = 1e6
@@ -33,22 +39,39 @@ def chain(order: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
     A = np.diag(np.ones(order - 1), 1)
     B = np.zeros((order, 1))
     B[-1, 0] = 1.0
-    sysd = control.c2d(control.ss(A, B, np.eye(order), np.zeros((order, 1))), dt, "zoh")
-    return np.asarray(sysd.A), np.asarray(sysd.B)
+    Ad, Bd, _, _, _ = cont2discrete((A, B, np.eye(order), np.zeros((order, 1))), dt, "zoh")
+    return np.asarray(Ad), np.asarray(Bd)
 
 
 def chain_lqr(q: float, r: float, dt: float, order: int = 4) -> np.ndarray:
     """Discrete LQR gain (1 x order) of an integrator chain with scalar weights q I and r."""
-    Ad, Bd = chain(order, dt)
-    K, _, _ = control.dlqr(Ad, Bd, q * dt * np.eye(order), r * dt * np.eye(1))
-    return np.asarray(K).ravel()
+    Ad, Bd = (np.array(m, ndmin=2, dtype=float) for m in chain(order, dt))  # fresh C-ordered copies,
+    Q, R, N = q * dt * np.eye(order), r * dt * np.eye(1), np.zeros((order, 1))  # as python-control
+    X = solve_discrete_are(Ad, Bd, Q, R, e=None, s=N)
+    return solve(Bd.T @ X @ Bd + R, Bd.T @ X @ Ad + N.T).ravel()
 
 
 def critically_damped(T: float, dt: float) -> np.ndarray:
     """Gain (1 x 2) placing both discrete poles of a double integrator at exp(-dt / T)."""
     Ad, Bd = chain(2, dt)
     z = exp(-dt / T)
-    return np.asarray(control.acker(Ad, Bd, [z, z])).ravel()
+    return acker(Ad, Bd, [z, z])
+
+
+def acker(A: np.ndarray, B: np.ndarray, poles) -> np.ndarray:
+    """Ackermann's formula: K with eig(A - B K) = ``poles`` (single input)."""
+    n = A.shape[0]
+    ctrb = np.zeros((n, n))
+    ctrb[:, :1] = B
+    for k in range(1, n):
+        ctrb[:, k:k + 1] = np.dot(A, ctrb[:, k - 1:k])
+    if np.linalg.matrix_rank(ctrb) != n:
+        raise ValueError("system not reachable: pole placement undefined")
+    p = np.real(np.poly(poles))
+    pmat = p[n] * np.linalg.matrix_power(A, 0)
+    for i in np.arange(1, n + 1):
+        pmat = pmat + p[n - i] * np.linalg.matrix_power(A, i)
+    return np.linalg.solve(ctrb, pmat)[-1, :]
 
 
 @dataclass(frozen=True)

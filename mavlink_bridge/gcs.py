@@ -1,7 +1,19 @@
-"""A scripted ground station over pymavlink's ``mavutil`` (used by ``tailsitter launch`` and tests).
+"""A scripted ground station over pymavlink's ``mavutil``: the one MAVLink client of
+``tailsitter launch``, ``tailsitter regress`` and the tests.
 
-It talks to the autopilot exactly as a GCS does: heartbeats, MISSION_COUNT / MISSION_ITEM_INT
-uploads answering MISSION_REQUEST_INT, downloads, COMMAND_LONG with COMMAND_ACK, PARAM_*.
+It talks to the autopilot exactly as a GCS does (system 255, component 190, HEARTBEAT at 1 Hz,
+MAVLink 2 framing): MISSION_COUNT / MISSION_ITEM_INT uploads answering MISSION_REQUEST_INT,
+downloads, COMMAND_LONG with COMMAND_ACK (resent with an incremented confirmation), PARAM_*, and
+long STATUSTEXTs reassembled from their chunks (``statustexts``). Every MISSION_ITEM_REACHED
+(``reached``) and MISSION_CURRENT (``progress``) is remembered whatever is being waited for.
+
+``fly_mission`` is the scripted flight of ``launch`` and ``regress``: wait for the autopilot's
+HEARTBEAT, upload (refused, incomplete or legacy MISSION_REQUEST: an error), arm (repeated every
+0.2 s while DENIED, i.e. until the plant's first states have arrived), start with
+MAV_CMD_MISSION_START (QGroundControl's "Start Mission") or DO_SET_MODE to PX4 Auto/Mission
+(MAVSDK's ``start_mission``), and wait for MISSION_CURRENT ``mission_state`` COMPLETE (or
+MISSION_ITEM_REACHED of the last item). ``alive``, if given, is called between reads while waiting
+(at least every 0.1 s): it raises to abort a wait (a child process died, a deadline passed).
 """
 
 from __future__ import annotations
@@ -9,30 +21,45 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from mavlink_bridge.statustext import Reassembler  # noqa: E402
-from missions.items import MissionItem  # noqa: E402
+
+if TYPE_CHECKING:
+    from missions.items import MissionItem
 
 GCS_SYSID = 255
-GCS_COMPID = 190
+GCS_COMPID = 190  # QGroundControl's ids
+PX4_MAIN_MODE_AUTO, PX4_AUTO_SUB_MODE_MISSION = 4, 4  # PX4's custom modes (not in the common dialect)
+START_COMMANDS = ("mission-start", "set-mode")
+RETRY_RESULTS = (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+POLL_S = 0.1
 
 
 class GcsError(RuntimeError):
-    pass
+    """A refused or unanswered exchange: the one-line reason."""
+
+
+def enum_name(enum: str, value: int) -> str:
+    """``NAME (value)`` of a common-dialect enum entry, else the number."""
+    entry = mavlink.enums.get(enum, {}).get(value)
+    return f"{entry.name} ({value})" if entry is not None else str(value)
 
 
 class GroundStation:
-    def __init__(self, url: str, target_system: int = 1, target_component: int = 1) -> None:
+    def __init__(self, url: str, target_system: int = 1, target_component: int = 1,
+                 alive: Callable[[], None] | None = None) -> None:
         os.environ["MAVLINK20"] = "1"
         self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=GCS_COMPID,
                                                dialect="common")
         self.mav = self.conn.mav
         self.ts, self.tc = target_system, target_component
+        self.alive = alive
         self.statustexts: list[str] = []  # whole texts (long ones reassembled from chunks)
         self._texts = Reassembler()
         self.reached: list[int] = []  # every MISSION_ITEM_REACHED seq, in order
@@ -47,8 +74,14 @@ class GroundStation:
         now = time.monotonic()
         if now >= self._next_hb:
             self._next_hb = now + 1.0
-            ml = mavutil.mavlink
-            self.mav.heartbeat_send(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            self.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def _from_target(self, m: Any) -> bool:
+        return m.get_srcSystem() == self.ts and m.get_srcComponent() == self.tc
+
+    def last_text(self) -> str:
+        """`` (the last two STATUSTEXTs)`` for an error message, or ""."""
+        return f" ({' | '.join(self.statustexts[-2:])})" if self.statustexts else ""
 
     def recv(self, types: str | tuple[str, ...] | None = None, timeout: float = 1.0,
              cond: Callable[[Any], bool] | None = None) -> Any:
@@ -61,8 +94,10 @@ class GroundStation:
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
-            m = self.conn.recv_match(blocking=True, timeout=min(left, 0.2))
+            m = self.conn.recv_match(blocking=True, timeout=min(left, POLL_S))
             if m is None:
+                if self.alive is not None:
+                    self.alive()
                 continue
             kind = m.get_type()
             self.last[kind] = m
@@ -99,38 +134,78 @@ class GroundStation:
             self.recv("STATUSTEXT", left)
 
     def wait_heartbeat(self, timeout: float = 10.0) -> Any:
-        m = self.recv("HEARTBEAT", timeout, cond=lambda m: m.get_srcComponent() == self.tc)
+        m = self.recv("HEARTBEAT", timeout, cond=self._from_target)
         if m is None:
-            raise GcsError(f"no autopilot heartbeat within {timeout} s")
+            if self.alive is not None:
+                self.alive()  # a dead process or a passed deadline says so first
+            raise GcsError(f"no autopilot HEARTBEAT within {timeout:g} s")
         return m
 
     def command(self, command: int, *params: float, timeout: float = 2.0, retries: int = 3) -> int:
+        """COMMAND_LONG ``command``; its COMMAND_ACK result (resent up to ``retries`` times, the
+        confirmation field counting the resends)."""
         p = list(params) + [0.0] * (7 - len(params))
-        for _ in range(retries):
-            self.mav.command_long_send(self.ts, self.tc, command, 0, *p)
-            ack = self.recv("COMMAND_ACK", timeout, cond=lambda m: m.command == command)
+        for confirmation in range(retries):
+            self.mav.command_long_send(self.ts, self.tc, command, confirmation, *p)
+            ack = self.recv("COMMAND_ACK", timeout,
+                            cond=lambda m: m.command == command and self._from_target(m))
             if ack is not None:
-                return ack.result
-        raise GcsError(f"no COMMAND_ACK for command {command}")
+                return int(ack.result)
+        raise GcsError(f"no COMMAND_ACK for {enum_name('MAV_CMD', command)} after {retries} tries")
 
     def arm(self, arm: bool = True) -> int:
-        return self.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
 
-    def start_mission(self) -> int:
-        return self.command(mavutil.mavlink.MAV_CMD_MISSION_START, 0, 0)
+    def start_mission(self, how: str = "mission-start") -> int:
+        """Start the mission as QGroundControl does (``mission-start``: MAV_CMD_MISSION_START) or as
+        MAVSDK does (``set-mode``: DO_SET_MODE to PX4 Auto/Mission); the COMMAND_ACK result."""
+        cmd, params = self.start_command(how)
+        return self.command(cmd, *params)
 
-    def upload(self, items: list[MissionItem], timeout: float = 3.0, mission_type: int = 0) -> int:
-        """Upload ``items``; the MISSION_ACK type (0 = accepted)."""
-        self.mav.mission_count_send(self.ts, self.tc, len(items), mission_type)
+    @staticmethod
+    def start_command(how: str) -> tuple[int, tuple[float, ...]]:
+        if how == "set-mode":
+            return mavlink.MAV_CMD_DO_SET_MODE, (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+                                                 float(PX4_MAIN_MODE_AUTO), float(PX4_AUTO_SUB_MODE_MISSION))
+        if how == "mission-start":
+            return mavlink.MAV_CMD_MISSION_START, (0.0, 0.0)
+        raise ValueError(f"start {how!r}: use one of {', '.join(START_COMMANDS)}")
+
+    def upload(self, items: list[MissionItem], timeout: float = 3.0, mission_type: int = 0,
+               check: bool = False) -> int:
+        """Upload ``items`` (MISSION_COUNT, each MISSION_REQUEST_INT answered with MISSION_ITEM_INT);
+        the MISSION_ACK type (0 = accepted). ``check``: raise ``GcsError`` unless it is accepted after
+        every item was asked for, with MISSION_REQUEST_INT (a legacy MISSION_REQUEST is an error)."""
+        n = len(items)
+        sent: set[int] = set()
+
+        def want(m) -> bool:
+            return m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") and \
+                self._from_target(m) and getattr(m, "target_system", GCS_SYSID) in (0, GCS_SYSID)
+
+        self.mav.mission_count_send(self.ts, self.tc, n, mission_type)
         while True:
-            m = self.recv(("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"), timeout)
+            m = self.recv(None, timeout, cond=want)
             if m is None:
-                raise GcsError("mission upload: the autopilot stopped answering")
-            if m.get_type() == "MISSION_ACK":
-                return m.type
+                what = f"after item {max(sent)}" if sent else "to MISSION_COUNT"
+                raise GcsError(f"mission upload: no answer {what} within {timeout:g} s")
+            kind = m.get_type()
+            if kind == "MISSION_ACK":
+                if check and m.type != mavlink.MAV_MISSION_ACCEPTED:
+                    raise GcsError(f"mission upload refused: MISSION_ACK "
+                                   f"{enum_name('MAV_MISSION_RESULT', m.type)}{self.last_text()}")
+                if check and len(sent) != n:
+                    raise GcsError(f"mission upload: MISSION_ACK accepted after {len(sent)} of {n} items")
+                return int(m.type)
+            if kind == "MISSION_REQUEST" and check:
+                raise GcsError(f"mission upload: the autopilot asked for item {m.seq} with "
+                               "MISSION_REQUEST, not MISSION_REQUEST_INT")
+            if not 0 <= m.seq < n:
+                raise GcsError(f"mission upload: the autopilot asked for item {m.seq} of {n}")
             d = items[m.seq].as_dict()
             d["mission_type"] = mission_type
             self.mav.mission_item_int_send(self.ts, self.tc, **d)
+            sent.add(m.seq)
 
     def download(self, timeout: float = 3.0) -> list:
         self.mav.mission_request_list_send(self.ts, self.tc, 0)
@@ -161,7 +236,7 @@ class GroundStation:
 
     def set_param(self, name: str, value: float, timeout: float = 2.0) -> float:
         """Send PARAM_SET; the value the autopilot answers with (the old one if refused)."""
-        self.mav.param_set_send(self.ts, self.tc, name.encode(), value, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        self.mav.param_set_send(self.ts, self.tc, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32)
         m = self.recv("PARAM_VALUE", timeout, cond=lambda m: m.param_id == name)
         if m is None:
             raise GcsError(f"no PARAM_VALUE for {name}")
@@ -172,3 +247,51 @@ class GroundStation:
         if m is None:
             raise GcsError(f"mission_state {state} not reached within {timeout} s")
         return m
+
+    # -- the scripted flight -----------------------------------------------------------------------
+    def arm_when_ready(self, until: float) -> None:
+        """Arm, repeated every 0.2 s while DENIED (or TEMPORARILY_REJECTED) until ``until``
+        (time.monotonic()); ``GcsError`` if refused otherwise or still refused then."""
+        while True:
+            result = self.arm()
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                return
+            if result not in RETRY_RESULTS or time.monotonic() > until - 0.3:
+                raise GcsError(f"arming refused: {enum_name('MAV_RESULT', result)}{self.last_text()}")
+            self.recv(None, 0.2, cond=lambda m: False)  # wait, reading what arrives
+
+    def wait_mission_end(self, until: float, last_seq: int | None = None) -> str:
+        """Wait until MISSION_CURRENT says COMPLETE (or, with ``last_seq``, MISSION_ITEM_REACHED of that
+        item arrives, whichever comes first) or ``until`` passes (``GcsError``); which one ended it."""
+
+        def finished(m) -> bool:
+            if not self._from_target(m):
+                return False
+            if m.get_type() == "MISSION_CURRENT":
+                return m.mission_state == mavlink.MISSION_STATE_COMPLETE
+            return m.get_type() == "MISSION_ITEM_REACHED" and last_seq is not None and m.seq == last_seq
+
+        while True:
+            end = self.recv(("MISSION_CURRENT", "MISSION_ITEM_REACHED"), max(0.1, until - time.monotonic()),
+                            cond=finished)
+            if end is not None:
+                return "MISSION_CURRENT COMPLETE" if end.get_type() == "MISSION_CURRENT" else \
+                    f"MISSION_ITEM_REACHED {last_seq}"
+            if self.alive is not None:
+                self.alive()
+            if time.monotonic() >= until:
+                raise GcsError("the mission did not finish in time "
+                               f"(mission items reached: {len(self.reached)})")
+
+    def fly_mission(self, items: list[MissionItem], until: float, start: str = "mission-start",
+                    end_on_last_item: bool = False, heartbeat_timeout: float = 15.0) -> str:
+        """The scripted flight (module docstring) within ``until`` (time.monotonic()); how it ended."""
+        self.wait_heartbeat(min(heartbeat_timeout, max(0.1, until - time.monotonic())))
+        self.upload(items, timeout=5.0, check=True)
+        self.arm_when_ready(until)
+        cmd, params = self.start_command(start)
+        result = self.command(cmd, *params)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise GcsError(f"mission start ({enum_name('MAV_CMD', cmd)}) refused: "
+                           f"{enum_name('MAV_RESULT', result)}{self.last_text()}")
+        return self.wait_mission_end(until, items[-1].seq if end_on_last_item else None)

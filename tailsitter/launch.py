@@ -1,37 +1,46 @@
-"""``tailsitter sitl``, ``tailsitter controller`` and ``tailsitter launch`` (see tailsitter/cliutil.py)."""
+"""``tailsitter sitl``, ``tailsitter controller`` and ``tailsitter launch`` (see tailsitter/cliutil.py).
+
+Cheap to import (``tailsitter --help`` imports it to register the subcommands): the compiled laws,
+the flat maps, the missions' references and the plant are imported inside the command functions.
+"""
 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import math
-import os
 import signal
-import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from controller.base import Reference
-from controller.registry import CONTROLLER_NAMES, allocation_error
+from controller.catalog import CONTROLLER_NAMES, allocation_error
 from mavlink_bridge.link import LinkError, parse_url
-from missions.items import MissionError
-from missions.missionfile import path_items, read_mission_file
-from missions.paths import DEFAULT_PATH, PATH_NAMES, get_path
-from missions.plan_io import Mission, MissionFileError, write_plan, write_waypoints
-from sitl.plant import DEFAULT_PHYSICS_RATE
+from missions.catalog import DEFAULT_PATH, PATH_NAMES
 from tailsitter.cliutil import UsageError, positive, seed_arg
-from tailsitter.simulate import DEFAULT_CONTROL_RATE, tracking_mse
+from tailsitter.supervisor import ChildDied, Supervisor
 from vehicle.airframe import Airframe, load_airframe
+from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE, STATE_NAMES, period_usec
 from vehicle.geodesy import Home
-from vehicle.jit import warm
+
+if TYPE_CHECKING:
+    from controller.base import Reference
+    from mavlink_bridge.gcs import GroundStation
+    from missions.items import MissionItem
+    from missions.plan_io import Mission
 
 DEFAULT_HIL = "127.0.0.1:4560"
 DEFAULT_GCS = "udpout:127.0.0.1:14550"
 DEFAULT_API = "udpout:127.0.0.1:14540"
+# The spawn state of a bare ``tailsitter sitl``: the start of the default path (ascending turn),
+# Xi[sigma_d(0)] for ux5, so that it matches ``tailsitter controller --path ascending-turn``:
+# (x, y, z) = (0, -50, 0) m, (psi, phi, theta) = (0, -0.4202, -0.1970) rad, v = (5 pi, 0, 0) m/s,
+# omega = (0.05615, -0.1971, 0.2813) rad/s (paper frame, docs/conventions.md).
+DEFAULT_SPAWN = (0.0, -50.0, 0.0, 0.0, -0.42022560763967776, -0.19701827622915538,
+                 15.707963267948966, 0.0, 0.0, 0.056145175932344867, -0.19712549783439604,
+                 0.28127766963130602)
 
 
 def home_arg(text: str) -> Home:
@@ -42,6 +51,33 @@ def home_arg(text: str) -> Home:
     if not (-90 < lat < 90 and -180 <= lon <= 180 and math.isfinite(alt)):
         raise argparse.ArgumentTypeError(f"home {text!r} is out of range")
     return Home(lat, lon, alt)
+
+
+def spawn_arg(text: str) -> tuple[float, ...]:
+    """``X,Y,Z,PSI,PHI,THETA[,VX,VY,VZ[,WX,WY,WZ]]`` (paper frame: ENU m, rad, m/s, rad/s): the 12
+    states, those left out 0."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) not in (6, 9, 12) or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(
+            "spawn must be 6, 9 or 12 finite numbers X,Y,Z,PSI,PHI,THETA[,VX,VY,VZ[,WX,WY,WZ]], "
+            f"got {text!r}")
+    return tuple(values + [0.0] * (len(STATE_NAMES) - len(values)))
+
+
+def spawn_text(xi) -> str:
+    """The ``--spawn`` argument of a state (12 values, written exactly: repr round-trips)."""
+    return ",".join(repr(float(v)) for v in xi)
+
+
+def reference_spawn(reference: Reference, airframe: Airframe) -> tuple[float, ...]:
+    """Where the launcher holds the vehicle for a reference: its start Xi[sigma_d(0)], no bias (the
+    plant adds the eq (28) bias of its seed)."""
+    from tailsitter.simulate import initial_state
+
+    return tuple(float(v) for v in initial_state(reference, airframe, None))
 
 
 def url_arg(text: str) -> str:
@@ -68,7 +104,8 @@ def _common(p: argparse.ArgumentParser, reference: bool = True) -> None:
     p.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
                    help=f"control rate in Hz (default {DEFAULT_CONTROL_RATE:g})")
     p.add_argument("--home", type=home_arg, default=None,
-                   help="home LAT,LON,ALT (default: the mission file's, else PX4's Zurich)")
+                   help="home LAT,LON,ALT (default: " + ("the mission file's, else " if reference else "")
+                   + "PX4's Zurich)")
 
 
 def _noise(p: argparse.ArgumentParser) -> None:
@@ -79,8 +116,12 @@ def _noise(p: argparse.ArgumentParser) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("sitl", help="the plant process: HIL_STATE_QUATERNION out, actuators in")
-    _common(s)
+    _common(s, reference=False)
     _noise(s)
+    s.add_argument("--spawn", type=spawn_arg, default=DEFAULT_SPAWN, metavar="X,Y,Z,PSI,PHI,THETA[,VX,VY,VZ]",
+                   help="the launcher's state (paper frame: ENU m, rad, m/s; optionally ,WX,WY,WZ in rad/s; "
+                   "left-out values 0); the eq (28) bias of --seed is added (default: the start of the "
+                   f"ascending-turn path, {', '.join(f'{v:.4g}' for v in DEFAULT_SPAWN)})")
     s.add_argument("--url", type=url_arg, default=f"udpout:{DEFAULT_HIL}",
                    help=f"where the controller listens (default udpout:{DEFAULT_HIL})")
     s.add_argument("--physics-rate", type=positive("physics rate"), default=DEFAULT_PHYSICS_RATE)
@@ -140,50 +181,25 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # -- sitl --------------------------------------------------------------------------------------------
-def _mission(args: argparse.Namespace) -> Mission | None:
-    """The --mission file read (missions.plan_io), with --home (if given) as its home."""
-    if getattr(args, "mission", None) is None:
-        return None
-    try:
-        m = read_mission_file(args.mission, args.home)
-    except MissionFileError as exc:
-        raise UsageError(f"--mission: {exc}") from None
-    if args.home is not None:
-        m.home = args.home
-    return m
-
-
-def _reference(args: argparse.Namespace, airframe, mission: Mission | None):
-    if mission is not None:
-        from missions.reference import build_reference
-
-        try:
-            return build_reference(mission.items, mission.home, airframe)
-        except MissionError as exc:
-            raise UsageError(f"--mission {args.mission}: {exc}") from None
-    return get_path(args.path or DEFAULT_PATH)
-
-
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from tailsitter.plant_process import PlantProcess, launch_state_for, run_plant
+    from tailsitter.plant_process import PlantProcess, run_plant
 
     af = load_airframe(args.airframe)
     seed = None if args.no_noise else args.seed
     _check_rate(args.rate)
-    mission = _mission(args)
-    ref = _reference(args, af, mission)
-    home = mission.home if mission is not None else (args.home or Home())
     try:
-        proc = PlantProcess(af, launch_state_for(ref, af, seed), args.url, args.rate, args.physics_rate, seed,
-                            home, args.realtime, args.resend_timeout, args.steps)
+        proc = PlantProcess(af, args.spawn, args.url, args.rate, args.physics_rate, seed, args.home or Home(),
+                            args.realtime, args.resend_timeout, args.steps)
     except (ValueError, LinkError) as exc:
         raise UsageError(str(exc)) from None
     return run_plant(proc, args.log, args.json)
 
 
 def _check_rate(rate: float) -> None:
-    if abs(1e6 / rate - round(1e6 / rate)) > 1e-6:
-        raise UsageError(f"--rate {rate:g}: the control period must be a whole number of µs")
+    try:
+        period_usec(rate)
+    except ValueError:
+        raise UsageError(f"--rate {rate:g}: the control period must be a whole number of µs") from None
 
 
 # -- controller ----------------------------------------------------------------------------------
@@ -216,55 +232,42 @@ def cmd_controller(args: argparse.Namespace) -> int:
 
 
 # -- launch ----------------------------------------------------------------------------------------
-def _pdeathsig() -> None:  # the child dies with launch, even if launch is killed outright
+def _mission(args: argparse.Namespace) -> Mission | None:
+    """The --mission file read (missions.plan_io), with --home (if given) as its home."""
+    if getattr(args, "mission", None) is None:
+        return None
+    from missions.missionfile import read_mission_file
+    from missions.plan_io import MissionFileError
+
     try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
+        m = read_mission_file(args.mission, args.home)
+    except MissionFileError as exc:
+        raise UsageError(f"--mission: {exc}") from None
+    if args.home is not None:
+        m.home = args.home
+    return m
 
 
-def _spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
-    env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
-    err = err_path.open("w")
-    return subprocess.Popen([sys.executable, "-m", "tailsitter.cli", *argv], stdout=subprocess.DEVNULL,
-                            stderr=err, stdin=subprocess.DEVNULL, env=env, preexec_fn=_pdeathsig)
+def _reference(args: argparse.Namespace, airframe: Airframe, mission: Mission | None) -> Reference:
+    if mission is not None:
+        from missions.items import MissionError
+        from missions.reference import build_reference
 
-
-def stop_processes(procs: list[subprocess.Popen], timeout: float = 5.0) -> None:
-    """SIGTERM each running process, wait up to ``timeout`` s in all, then kill what is left."""
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + timeout
-    for p in procs:
         try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+            return build_reference(mission.items, mission.home, airframe)
+        except MissionError as exc:
+            raise UsageError(f"--mission {args.mission}: {exc}") from None
+    from missions.paths import get_path
 
-
-def _tail(path: Path, n: int = 3) -> str:
-    try:
-        lines = path.read_text().strip().splitlines()
-    except OSError:
-        return ""
-    return " | ".join(lines[-n:])
-
-
-class ChildDied(RuntimeError):
-    pass
-
-
-def _check(procs: dict[str, subprocess.Popen], errs: dict[str, Path]) -> None:
-    for name, p in procs.items():
-        if p.poll() is not None:
-            raise ChildDied(f"the {name} process exited with code {p.returncode}: {_tail(errs[name])}")
+    return get_path(args.path or DEFAULT_PATH)
 
 
 def summarize(log: Path, reference: Reference, airframe: Airframe, rate: float, duration: float | None,
               controller_stats: dict | None) -> dict:
+    import numpy as np
+
     from controller.flat import flat_state
+    from tailsitter.simulate import tracking_mse
 
     data = np.load(log)
     plant = json.loads(str(data["summary"]))
@@ -293,11 +296,36 @@ def _print_summary(s: dict) -> None:
     print(f"log: {s['log']} (MCAP), {s.get('tlog')} (tlog), plant {s.get('plant_log')}")
 
 
-def cmd_launch(args: argparse.Namespace) -> int:
-    from mavlink_bridge.gcs import GcsError, GroundStation
+@dataclass
+class LaunchPlan:
+    """What one ``tailsitter launch`` flies, and where its files go."""
+
+    airframe: Airframe
+    seed: int | None
+    home: Home
+    reference: Reference
+    duration: float
+    realtime: float | None
+    log_dir: Path
+    mission_file: Path
+    items: list[MissionItem]
+    flight_log: Path
+
+    @property
+    def tlog(self) -> Path:
+        return self.flight_log.with_suffix(".tlog")
+
+    @property
+    def plant_log(self) -> Path:
+        return self.log_dir / "plant.npz"
+
+
+def _prepare(args: argparse.Namespace) -> LaunchPlan:
+    """Check the options, build the reference and write the default mission (usage errors first)."""
+    from missions.missionfile import path_items
+    from missions.plan_io import Mission, write_plan, write_waypoints
 
     af = load_airframe(args.airframe)
-    seed = None if args.no_noise else args.seed
     _check_rate(args.rate)
     if not 0 < args.hil_port < 65536:
         raise UsageError(f"--hil-port {args.hil_port} is out of range 1..65535")
@@ -322,80 +350,104 @@ def cmd_launch(args: argparse.Namespace) -> int:
     flight_log = args.log or log_dir / "flight.mcap"
     if not flight_log.parent.is_dir():
         raise UsageError(f"--log {flight_log}: folder {flight_log.parent} does not exist")
-    tlog = flight_log.with_suffix(".tlog")
+    return LaunchPlan(af, None if args.no_noise else args.seed, home, ref, duration, realtime, log_dir,
+                      mission_file, items, flight_log)
+
+
+def _child_argvs(args: argparse.Namespace, plan: LaunchPlan) -> dict[str, list[str]]:
+    """The controller's and the plant's command lines; the plant's launcher at the reference's start."""
+    home = plan.home
     common = ["--rate", repr(args.rate), "--home", f"{home.lat!r},{home.lon!r},{home.alt!r}"]
     if args.airframe:
         common += ["--airframe", str(args.airframe)]
     hil = f"127.0.0.1:{args.hil_port}"
-    ctrl_argv = ["controller", *common, "--controller", args.controller, "--hil-url", f"udpin:{hil}",
-                 "--gcs-url", args.gcs_url, "--api-url", args.api_url,
-                 "--stats", str(log_dir / "controller.json"), "--log", str(flight_log), "--tlog", str(tlog)]
+    ctrl = ["controller", *common, "--controller", args.controller, "--hil-url", f"udpin:{hil}",
+            "--gcs-url", args.gcs_url, "--api-url", args.api_url,
+            "--stats", str(plan.log_dir / "controller.json"), "--log", str(plan.flight_log),
+            "--tlog", str(plan.tlog)]
     if args.mission is None:
-        ctrl_argv += ["--path", args.path or DEFAULT_PATH]
+        ctrl += ["--path", args.path or DEFAULT_PATH]
     if args.duration:
-        ctrl_argv += ["--duration", repr(args.duration)]
-    if realtime is not None:
-        ctrl_argv += ["--realtime"]
-    plant_argv = ["sitl", *common, "--url", f"udpout:{hil}", "--log", str(log_dir / "plant.npz")]
-    plant_argv += ["--mission", str(mission_file)] if args.mission else ["--path", args.path or DEFAULT_PATH]
-    plant_argv += ["--no-noise"] if seed is None else ["--seed", str(seed)]
-    if realtime is not None:
-        plant_argv += ["--realtime", repr(realtime)]
-    errs = {"controller": log_dir / "controller.err", "plant": log_dir / "plant.err"}
-    gcs = None
-    if not args.interactive:  # the scripted GCS listens where the API stream goes
-        api = parse_url(args.api_url)
-        try:
-            gcs = GroundStation(f"udpin:{api.host}:{api.port}")
-        except OSError as exc:
-            raise UsageError(f"cannot listen on the API port {api.host}:{api.port} for the scripted "
-                             f"flight ({exc}); is a ground station on it? pick another --api-url") from None
+        ctrl += ["--duration", repr(args.duration)]
+    if plan.realtime is not None:
+        ctrl += ["--realtime"]
+    plant = ["sitl", *common, "--url", f"udpout:{hil}", "--log", str(plan.plant_log),
+             "--spawn", spawn_text(reference_spawn(plan.reference, plan.airframe))]
+    plant += ["--no-noise"] if plan.seed is None else ["--seed", str(plan.seed)]
+    if plan.realtime is not None:
+        plant += ["--realtime", repr(plan.realtime)]
+    return {"controller": ctrl, "plant": plant}
+
+
+def _scripted_gcs(args: argparse.Namespace) -> GroundStation | None:
+    """The scripted ground station, listening where the API stream goes (None: --interactive)."""
+    if args.interactive:
+        return None
+    from mavlink_bridge.gcs import GroundStation
+
+    api = parse_url(args.api_url)
+    try:
+        return GroundStation(f"udpin:{api.host}:{api.port}")
+    except OSError as exc:
+        raise UsageError(f"cannot listen on the API port {api.host}:{api.port} for the scripted "
+                         f"flight ({exc}); is a ground station on it? pick another --api-url") from None
+
+
+def _warm() -> None:
     # The numba kernels compile here, once, not in the two processes (which would each wait for
     # the other's compile and miss the heartbeat wait): docs/performance.md.
+    from tailsitter.warmup import warm
+
     warm(lambda m: print(f"tailsitter launch: {m}", file=sys.stderr, flush=True))
-    procs: dict[str, subprocess.Popen] = {}
-    status, code = "ok", 0
-    interrupted = False
+
+
+def _wait_interactive(args: argparse.Namespace, plan: LaunchPlan, sup: Supervisor) -> None:
+    """Real time, for a ground station: until Ctrl-C / SIGTERM (KeyboardInterrupt) or a child dies."""
+    ch = sup.children
+    print(f"tailsitter launch: plant (pid {ch['plant'].pid}) and controller "
+          f"(pid {ch['controller'].pid}) running in real time (x{plan.realtime:g}); "
+          f"ground stations: {args.gcs_url} (QGroundControl), {args.api_url} (MAVSDK). "
+          "Ctrl-C to stop.", flush=True)
+    print(f"tailsitter launch: mission files for the ground station: {plan.mission_file}"
+          + (f", {plan.log_dir / 'mission.plan'}" if args.mission is None else ""), flush=True)
+    while True:
+        sup.check()
+        time.sleep(0.2)
+
+
+def _fly_scripted(args: argparse.Namespace, plan: LaunchPlan, sup: Supervisor, gcs: GroundStation) -> None:
+    """Heartbeat, upload, arm, start, wait for the mission's end (mavlink_bridge.gcs.fly_mission)."""
+    from mavlink_bridge.gcs import GcsError
+
+    wall_limit = args.timeout or max(60.0, 20.0 * plan.duration)
+    until = time.monotonic() + wall_limit
+
+    def alive() -> None:
+        sup.check()
+        if time.monotonic() > until:
+            raise GcsError(f"the mission did not finish within {wall_limit:g} s")
+
+    gcs.alive = alive
+    gcs.fly_mission(plan.items, until, heartbeat_timeout=10.0)
+
+
+def _run(args: argparse.Namespace, plan: LaunchPlan, gcs: GroundStation | None,
+         argvs: dict[str, list[str]]) -> tuple[Supervisor, str, int, bool]:
+    """Start both children, fly (or wait for Ctrl-C), stop both: (children, status, code, interrupted)."""
+    from mavlink_bridge.gcs import GcsError
+
+    sup = Supervisor(plan.log_dir)
+    status, code, interrupted = "ok", 0, False
     # Ctrl-C and SIGTERM stop cleanly (even when started in the background, where SIGINT is ignored).
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
-        procs["controller"] = _spawn(ctrl_argv, errs["controller"])
-        procs["plant"] = _spawn(plant_argv, errs["plant"])
-        if args.interactive:
-            print(f"tailsitter launch: plant (pid {procs['plant'].pid}) and controller "
-                  f"(pid {procs['controller'].pid}) running in real time (x{realtime:g}); "
-                  f"ground stations: {args.gcs_url} (QGroundControl), {args.api_url} (MAVSDK). "
-                  "Ctrl-C to stop.", flush=True)
-            print(f"tailsitter launch: mission files for the ground station: {mission_file}"
-                  + (f", {log_dir / 'mission.plan'}" if args.mission is None else ""), flush=True)
-            while True:
-                _check(procs, errs)
-                time.sleep(0.2)
-        assert gcs is not None
-        wall_limit = args.timeout or max(60.0, 20.0 * duration)
-        deadline = time.monotonic() + wall_limit
-        gcs.wait_heartbeat(10.0)
-        _check(procs, errs)
-        ack = gcs.upload(items)
-        if ack != 0:
-            raise GcsError(f"mission upload refused (MISSION_ACK {ack}): {' | '.join(gcs.statustexts[-2:])}")
-        while True:  # arming needs the plant's first states
-            _check(procs, errs)
-            if gcs.arm() == 0:
-                break
-            if time.monotonic() > deadline:
-                raise GcsError("arming refused: " + " | ".join(gcs.statustexts[-2:]))
-            time.sleep(0.2)
-        if gcs.start_mission() != 0:
-            raise GcsError("mission start refused: " + " | ".join(gcs.statustexts[-2:]))
-        while True:
-            _check(procs, errs)
-            m = gcs.recv("MISSION_CURRENT", 0.5, cond=lambda m: m.mission_state == 5)
-            if m is not None:
-                break
-            if time.monotonic() > deadline:
-                raise GcsError(f"the mission did not finish within {wall_limit:g} s")
+        sup.start("controller", argvs["controller"])
+        sup.start("plant", argvs["plant"])
+        if gcs is None:
+            _wait_interactive(args, plan, sup)
+        else:
+            _fly_scripted(args, plan, sup, gcs)
     except KeyboardInterrupt:
         interrupted = True
     except ChildDied as exc:
@@ -405,33 +457,36 @@ def cmd_launch(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the cleanup short
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        stop_processes(list(procs.values()))
+        sup.stop(["plant", "controller"])  # the plant first: it writes its log while the link is up
         if gcs is not None:
             gcs.close()
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    for name in ("plant", "controller"):  # a child that failed on its own says why
-        p = procs.get(name)
-        if p is not None and p.returncode not in (0, -signal.SIGTERM, -signal.SIGINT) and code == 0:
-            status, code = f"the {name} process exited with code {p.returncode}: {_tail(errs[name])}", 1
-    log = log_dir / "plant.npz"
+    failed = sup.failure(["plant", "controller"])  # a child that failed on its own says why
+    if failed is not None and code == 0:
+        status, code = failed, 1
+    return sup, status, code, interrupted
+
+
+def _summarise(args: argparse.Namespace, plan: LaunchPlan, status: str, code: int, interrupted: bool) -> int:
+    """Measure the flight from the plant's log; print it (or JSON); the exit code."""
+    log = plan.plant_log
     if not log.exists():
         if interrupted and code == 0:
-            print(f"tailsitter launch: stopped before the plant was up; nothing flown (see {log_dir})")
+            print(f"tailsitter launch: stopped before the plant was up; nothing flown (see {plan.log_dir})")
             return 0
-        print(f"tailsitter launch: {status}; no flight log (see {log_dir})", file=sys.stderr)
+        print(f"tailsitter launch: {status}; no flight log (see {plan.log_dir})", file=sys.stderr)
         return code or 1
-    ctrl_stats = None
-    if (log_dir / "controller.json").exists():
-        ctrl_stats = json.loads((log_dir / "controller.json").read_text())
-    flown = None if args.interactive and interrupted else duration
-    summary = summarize(log, ref, af, args.rate, flown, ctrl_stats)
-    summary.update(log=str(flight_log) if flight_log.exists() else None, plant_log=str(log),
-                   tlog=str(tlog) if tlog.exists() else None)
+    stats_file = plan.log_dir / "controller.json"
+    ctrl_stats = json.loads(stats_file.read_text()) if stats_file.exists() else None
+    flown = None if args.interactive and interrupted else plan.duration
+    summary = summarize(log, plan.reference, plan.airframe, args.rate, flown, ctrl_stats)
+    summary.update(log=str(plan.flight_log) if plan.flight_log.exists() else None, plant_log=str(log),
+                   tlog=str(plan.tlog) if plan.tlog.exists() else None)
     summary.update(status=status, interrupted=interrupted,
                    path=None if args.mission else (args.path or DEFAULT_PATH),
-                   mission=str(mission_file), controller_name=args.controller, seed=seed,
-                   mode="realtime" if realtime is not None else "lockstep", log_dir=str(log_dir))
+                   mission=str(plan.mission_file), controller_name=args.controller, seed=plan.seed,
+                   mode="realtime" if plan.realtime is not None else "lockstep", log_dir=str(plan.log_dir))
     if args.json:
         print(json.dumps(summary))
     else:
@@ -439,3 +494,17 @@ def cmd_launch(args: argparse.Namespace) -> int:
     if code:
         print(f"tailsitter launch: {status}", file=sys.stderr)
     return code
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    plan = _prepare(args)
+    gcs = _scripted_gcs(args)
+    try:
+        _warm()
+        argvs = _child_argvs(args, plan)
+    except BaseException:
+        if gcs is not None:
+            gcs.close()
+        raise
+    _, status, code, interrupted = _run(args, plan, gcs, argvs)
+    return _summarise(args, plan, status, code, interrupted)

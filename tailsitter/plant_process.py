@@ -5,6 +5,11 @@ the HIL_ACTUATOR_CONTROLS that echoes that ``time_usec`` (docs/conventions.md, "
 "The HIL link"). The vehicle starts held on a launcher at its launch state (the model has no
 propeller wash, so it cannot take off) and is released by the first armed actuator output.
 
+The launch state is the spawn state it is given (a pose and a velocity in the paper's frame, as a
+PX4 simulator is given a spawn pose; ``tailsitter launch`` and ``regress`` pass the start of the
+mission's reference, Xi[sigma_d(0)]), plus the eq (28) initial bias of ``seed`` (none with
+``seed=None``). The plant knows no reference, mission or controller.
+
 * Lockstep (default): the plant steps only when the answer for the current step has arrived. A
   lost message is resent after ``resend_timeout`` s of wall time; an answer for an older step
   (late, or the duplicate of a resend) is ignored; each is counted. While held on the launcher
@@ -26,38 +31,35 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
-from controller.base import Reference
 from mavlink_bridge import wire
 from mavlink_bridge.link import Link
-from sitl.plant import DEFAULT_PHYSICS_RATE, Plant
-from tailsitter.simulate import DEFAULT_CONTROL_RATE, initial_state
+from sitl.plant import Plant
 from vehicle.airframe import Airframe
-from vehicle.dynamics import GimbalLockError, NonFiniteError, rotation, xi_dot
+from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE, period_usec
+from vehicle.dynamics import GimbalLockError, NonFiniteError, xi_dot
+from vehicle.frames import rotation
 from vehicle.geodesy import Home
 from vehicle.noise import NO_NOISE, PAPER_EQ28, streams
 
 PLANT_SYSID = 1
-PLANT_COMPID = 25  # MAV_COMP_ID_USER1: the simulator, not the autopilot (component 1)
+PLANT_COMPID = mavlink.MAV_COMP_ID_USER1  # 25: the simulator, not the autopilot (component 1)
 DEFAULT_PLANT_URL = "udpout:127.0.0.1:4560"
-SAFETY_ARMED = 128
+SAFETY_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 HEARTBEAT_PERIOD = 1.0  # s of wall time
-MAV_TYPE_TAILSITTER = 19
+# MAV_TYPE 19 is MAV_TYPE_VTOL_DUOROTOR in this pymavlink (VTOL_TAILSITTER_DUOROTOR in newer ones).
 
 
-class Stop(Exception):
-    """SIGTERM / SIGINT: leave the loop, write the log, exit 0."""
-
-
-def _stop(signum: int, frame: object) -> None:
-    raise Stop()
-
-
-def period_usec(control_rate: float) -> int:
-    p = 1e6 / control_rate
-    if abs(p - round(p)) > 1e-6:
-        raise ValueError(f"control rate {control_rate:g} Hz: the period must be a whole number of µs")
-    return round(p)
+def launch_state(spawn, seed: int | None) -> np.ndarray:
+    """The state on the launcher: ``spawn`` (12 values) plus the eq (28) initial bias of ``seed``."""
+    xi = np.array(spawn, dtype=float)
+    if xi.shape != (12,):
+        raise ValueError(f"the spawn state needs 12 values, got shape {xi.shape}")
+    if seed is None:
+        return xi
+    rng_state, _ = streams(seed)
+    return PAPER_EQ28.sample_initial_state(xi, rng_state)
 
 
 @dataclass
@@ -103,7 +105,7 @@ class PlantProcess:
     def __init__(
         self,
         airframe: Airframe,
-        launch_state: np.ndarray,
+        spawn: np.ndarray,
         url: str = DEFAULT_PLANT_URL,
         control_rate: float = DEFAULT_CONTROL_RATE,
         physics_rate: float = DEFAULT_PHYSICS_RATE,
@@ -125,11 +127,12 @@ class PlantProcess:
             uncertainty, rng = NO_NOISE, None
         else:
             uncertainty, rng = PAPER_EQ28, streams(seed)[1]
-        self.plant = Plant(airframe, np.array(launch_state, dtype=float), physics_rate, uncertainty, rng)
+        self.plant = Plant(airframe, launch_state(spawn, seed), physics_rate, uncertainty, rng)
         self.plant.substeps(self.dt)  # validate the rates now
         self.launch_state = self.plant.xi.copy()
         self.link = Link(url, PLANT_SYSID, PLANT_COMPID)
         self.stats = PlantStats()
+        self.stop_requested = False  # set by SIGTERM / SIGINT (run_plant): the loops end between steps
         self.released = False
         self.u_last = np.zeros(4)
         self._applied_usec = -1  # time_usec of the newest answer applied
@@ -156,7 +159,9 @@ class PlantProcess:
     def _heartbeat(self, now: float) -> None:
         if now >= self._next_hb:
             self._next_hb = now + HEARTBEAT_PERIOD
-            self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_TAILSITTER, 8, 0, 0, 4))
+            self.link.send(self.link.mav.heartbeat_encode(
+                mavlink.MAV_TYPE_VTOL_DUOROTOR, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                mavlink.MAV_STATE_ACTIVE))
 
     def _take(self, answers: list, want_usec: int) -> object | None:
         """The answer for ``want_usec`` among ``answers``; counts late and duplicate ones.
@@ -229,7 +234,7 @@ class PlantProcess:
             self._run_realtime()
 
     def _done(self) -> bool:
-        return self.max_steps is not None and self.stats.steps >= self.max_steps
+        return self.stop_requested or (self.max_steps is not None and self.stats.steps >= self.max_steps)
 
     def _run_lockstep(self) -> None:
         import select
@@ -244,6 +249,8 @@ class PlantProcess:
             deadline = t_send + self.resend_timeout
             hit = None
             while hit is None:
+                if self.stop_requested:
+                    return
                 now = time.perf_counter()
                 self._heartbeat(now)
                 if now >= deadline:
@@ -322,22 +329,21 @@ class PlantProcess:
         )
 
 
-def launch_state_for(reference: Reference, airframe: Airframe, seed: int | None) -> np.ndarray:
-    """The default launch state: the start of the reference, Xi[sigma_d(0)], with the eq (28) bias."""
-    return initial_state(reference, airframe, seed)
-
-
 def run_plant(proc: PlantProcess, log: Path | None, stats_json: bool = False) -> int:
     """Run until SIGINT/SIGTERM (or ``max_steps``); write the log; 0 on a clean stop."""
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+
+    def request_stop(signum: int, frame: object) -> None:
+        proc.stop_requested = True  # only a flag: the loop ends between two steps, never inside one
+
+    signal.signal(signal.SIGTERM, request_stop)
+    signal.signal(signal.SIGINT, request_stop)
     code = 0
     mode = "lockstep" if proc.speed is None else f"real time x{proc.speed:g}"
     print(f"tailsitter sitl: on the launcher, sending states to {proc.link.url} ({mode}, "
           f"{proc.control_rate:g} Hz)", file=sys.stderr, flush=True)
     try:
         proc.run()
-    except (Stop, KeyboardInterrupt):
+    except KeyboardInterrupt:
         pass
     except (NonFiniteError, GimbalLockError) as exc:
         print(f"tailsitter sitl: flight diverged: {exc}", file=sys.stderr, flush=True)

@@ -9,18 +9,16 @@ tracking from the plant's log against the mission's reference (docs/conventions.
 error"). The measured numbers are compared with bounds stored beside the missions
 (``missions/files/bounds.toml``, docs/regress.md).
 
-Only the processes' command lines and the MAVLink wire are used: nothing of the bridge is imported
-except ``tailsitter.rig.free_udp_ports``.
+Only the processes' command lines and the MAVLink wire are used: the processes are started and
+stopped by ``tailsitter.supervisor``, the ground station is ``mavlink_bridge.gcs.GroundStation``,
+and the plant is given the mission's start as its ``--spawn`` state. Cheap to import (the command
+line reads its defaults): numpy, pymavlink, the flat maps and the references are imported where used.
 """
 
 from __future__ import annotations
 
-import ctypes
 import json
 import math
-import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -30,21 +28,18 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
-
-from controller.flat import flat_state
-from controller.registry import ALLOCATION, CONTROLLER_NAMES, allocation_error
-from mavlink_bridge.statustext import Reassembler
-from missions.items import MissionError, MissionItem
-from missions.missionfile import FILES_DIR
-from missions.paths import PATH_NAMES
-from missions.plan_io import Mission, MissionFileError, read_mission
-from missions.reference import MissionReference, build_reference
-from tailsitter.simulate import DEFAULT_CONTROL_RATE, tracking_mse
+from controller.catalog import ALLOCATION, CONTROLLER_NAMES, allocation_error
+from missions.catalog import FILES_DIR, PATH_NAMES
+from tailsitter.supervisor import ChildDied, Supervisor, free_udp_ports
 from vehicle.airframe import Airframe, load_airframe
-from vehicle.jit import warm
+from vehicle.conventions import DEFAULT_CONTROL_RATE
+
+if TYPE_CHECKING:
+    from missions.items import MissionItem
+    from missions.plan_io import Mission
+    from missions.reference import MissionReference
 
 DEFAULT_BOUNDS = FILES_DIR / "bounds.toml"
 DEFAULT_MARGIN = 3.0
@@ -54,9 +49,8 @@ ERROR_KEYS = ("max_position_error", "final_position_error")
 METRICS = MSE_KEYS + ERROR_KEYS + ("dropped_steps",)
 UNITS = {"mse_p": "m^2", "mse_v": "(m/s)^2", "mse_q": "rad^2", "mse_omega": "(rad/s)^2",
          "max_position_error": "m", "final_position_error": "m", "dropped_steps": "steps"}
-START_COMMANDS = ("mission-start", "set-mode")
-GCS_SYSID, GCS_COMPID = 255, 190  # a ground station's ids (QGroundControl's)
-AUTOPILOT_SYSID, AUTOPILOT_COMPID = 1, 1
+START_COMMANDS = ("mission-start", "set-mode")  # mavlink_bridge.gcs.START_COMMANDS
+STOP_ORDER = ("plant", "controller")  # the plant first: it writes its log while the link is up
 
 
 class RegressError(Exception):
@@ -96,6 +90,10 @@ class LoadedMission:
 
 def load_mission(file: Path, airframe: Airframe) -> LoadedMission:
     """Read a ``.plan`` / ``.waypoints`` file and build its reference; ``RegressError`` if bad."""
+    from missions.items import MissionError
+    from missions.plan_io import MissionFileError, read_mission
+    from missions.reference import build_reference
+
     if not file.is_file():
         raise RegressError(f"{file}: no such mission file")
     try:
@@ -307,142 +305,6 @@ class Result:
                 "breaches": self.breaches, "facts": self.facts, "wall_s": self.wall_s}
 
 
-def _pdeathsig() -> None:  # the children die with us even if we are killed outright
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-def free_ports(n: int) -> list[int]:
-    """``n`` free UDP ports on 127.0.0.1 (never the defaults 14550, 14540, 4560)."""
-    from tailsitter.rig import free_udp_ports
-
-    while True:
-        ports = free_udp_ports(n)
-        if not {14550, 14540, 4560} & set(ports):
-            return ports
-
-
-def _enum_name(enum: str, value: int) -> str:
-    entry = mavlink.enums.get(enum, {}).get(value)
-    return f"{entry.name} ({value})" if entry is not None else str(value)
-
-
-class GroundStation:
-    """The ground-station side of one flight: listens where the controller's GCS stream goes."""
-
-    def __init__(self, port: int) -> None:
-        os.environ["MAVLINK20"] = "1"  # before mavutil is imported: MAVLink 2 framing
-        from pymavlink import mavutil
-
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=GCS_SYSID,
-                                               source_component=GCS_COMPID, dialect="common")
-        self.mav = self.conn.mav
-        self.statustexts: list[str] = []  # whole texts (long ones reassembled from chunks)
-        self._texts = Reassembler()
-        self.reached: list[int] = []
-        self.mission_states: list[int] = []
-        self._next_hb = 0.0
-
-    def close(self) -> None:
-        self.conn.close()
-
-    def recv(self, want: Callable[[object], bool], timeout: float, alive: Callable[[], None]):
-        """The first message ``want`` accepts within ``timeout`` s (None), calling ``alive()``
-        (which raises if a process died) between reads; heartbeats at 1 Hz."""
-        deadline = time.monotonic() + timeout
-        while True:
-            now = time.monotonic()
-            if now >= self._next_hb:
-                self._next_hb = now + 1.0
-                self.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
-                                        0, 0, 0)
-            if now >= deadline:
-                return None
-            m = self.conn.recv_match(blocking=True, timeout=min(0.1, deadline - now))
-            if m is None:
-                alive()
-                continue
-            kind = m.get_type()
-            if kind == "STATUSTEXT":
-                text = self._texts.feed(m)
-                if text is not None:
-                    self.statustexts.append(text)
-            elif kind == "MISSION_ITEM_REACHED":
-                self.reached.append(m.seq)
-            elif kind == "MISSION_CURRENT":
-                self.mission_states.append(m.mission_state)
-            if m.get_srcSystem() == AUTOPILOT_SYSID and m.get_srcComponent() == AUTOPILOT_COMPID and want(m):
-                return m
-
-    def last_text(self) -> str:
-        return f" ({' | '.join(self.statustexts[-2:])})" if self.statustexts else ""
-
-    def upload(self, items: list[MissionItem], alive: Callable[[], None], timeout: float = 5.0) -> None:
-        """MISSION_COUNT, answer each MISSION_REQUEST_INT with MISSION_ITEM_INT, MISSION_ACK accepted."""
-        n = len(items)
-        sent: set[int] = set()
-
-        def want(m) -> bool:
-            return m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") and \
-                getattr(m, "target_system", GCS_SYSID) in (0, GCS_SYSID)
-
-        self.mav.mission_count_send(AUTOPILOT_SYSID, AUTOPILOT_COMPID, n, 0)
-        while True:
-            m = self.recv(want, timeout, alive)
-            if m is None:
-                what = f"after item {max(sent)}" if sent else "to MISSION_COUNT"
-                raise FlightError(f"mission upload: no answer {what} within {timeout:g} s")
-            kind = m.get_type()
-            if kind == "MISSION_ACK":
-                if m.type != mavlink.MAV_MISSION_ACCEPTED:
-                    raise FlightError(f"mission upload refused: MISSION_ACK "
-                                      f"{_enum_name('MAV_MISSION_RESULT', m.type)}{self.last_text()}")
-                if len(sent) != n:
-                    raise FlightError(f"mission upload: MISSION_ACK accepted after {len(sent)} of {n} items")
-                return
-            if kind == "MISSION_REQUEST":
-                raise FlightError(f"mission upload: the autopilot asked for item {m.seq} with "
-                                  "MISSION_REQUEST, not MISSION_REQUEST_INT")
-            if not 0 <= m.seq < n:
-                raise FlightError(f"mission upload: the autopilot asked for item {m.seq} of {n}")
-            d = items[m.seq].as_dict()
-            d["mission_type"] = 0
-            self.mav.mission_item_int_send(AUTOPILOT_SYSID, AUTOPILOT_COMPID, **d)
-            sent.add(m.seq)
-
-    def command(self, command: int, params: tuple[float, ...], alive: Callable[[], None],
-                timeout: float = 2.0) -> int:
-        """COMMAND_LONG ``command``; its COMMAND_ACK result (resent up to 3 times)."""
-        p = list(params) + [0.0] * (7 - len(params))
-        for confirmation in range(3):
-            self.mav.command_long_send(AUTOPILOT_SYSID, AUTOPILOT_COMPID, command, confirmation, *p)
-            ack = self.recv(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout, alive)
-            if ack is not None:
-                return int(ack.result)
-        raise FlightError(f"no COMMAND_ACK for {_enum_name('MAV_CMD', command)} after 3 tries")
-
-
-def _tail(path: Path, n: int = 2) -> str:
-    try:
-        lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    except OSError:
-        return ""
-    return " | ".join(lines[-n:])
-
-
-def _stop(procs: list[subprocess.Popen], timeout: float = 10.0) -> None:
-    for p in procs:  # in order: the plant first, so it writes its log while the link is up
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
 def fly(case: Case, settings: Settings) -> Result:
     """Fly one case end to end over MAVLink; the result carries the metrics (not yet checked)."""
     t_start = time.monotonic()
@@ -458,98 +320,75 @@ def fly(case: Case, settings: Settings) -> Result:
     return res
 
 
-def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
+def _argvs(case: Case, settings: Settings, run_dir: Path, ports: list[int]) -> dict[str, list[str]]:
+    """The controller's and the plant's command lines; the plant's launcher at the mission's start."""
+    from tailsitter.launch import reference_spawn, spawn_text
+
     m = case.mission
     home = m.mission.home
-    hil, gcs_port, api_port = free_ports(3)
+    hil, gcs_port, api_port = ports
     common = ["--rate", repr(settings.control_rate), "--home", f"{home.lat!r},{home.lon!r},{home.alt!r}"]
     if settings.airframe:
         common += ["--airframe", settings.airframe]
-    ctrl_argv = ["controller", *common, "--controller", case.controller,
-                 "--hil-url", f"udpin:127.0.0.1:{hil}", "--gcs-url", f"udpout:127.0.0.1:{gcs_port}",
-                 "--api-url", f"udpout:127.0.0.1:{api_port}", "--stats", str(run_dir / "controller.json")]
+    ctrl = ["controller", *common, "--controller", case.controller,
+            "--hil-url", f"udpin:127.0.0.1:{hil}", "--gcs-url", f"udpout:127.0.0.1:{gcs_port}",
+            "--api-url", f"udpout:127.0.0.1:{api_port}", "--stats", str(run_dir / "controller.json")]
     if settings.mcap:
-        ctrl_argv += ["--log", str(run_dir / "controller.mcap")]
-    # The plant reads the same file (missions.plan_io, as here) to put its launcher at the start.
-    plant_argv = ["sitl", *common, "--mission", str(m.file.resolve()), "--url", f"udpout:127.0.0.1:{hil}",
-                  "--log", str(run_dir / "plant.npz")]
-    plant_argv += ["--no-noise"] if settings.seed is None else ["--seed", str(settings.seed)]
-    res.facts["commands"] = [" ".join(["tailsitter", *a]) for a in (ctrl_argv, plant_argv)]
-    env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
-    errs = {"controller": run_dir / "controller.err", "plant": run_dir / "plant.err"}
-    procs: dict[str, subprocess.Popen] = {}
-    try:
-        gcs = GroundStation(gcs_port)
-    except OSError as exc:
-        raise FlightError(f"cannot listen on UDP 127.0.0.1:{gcs_port}: {exc}") from None
+        ctrl += ["--log", str(run_dir / "controller.mcap")]
+    # Xi[sigma_d(0)] of the reference the controller builds from the uploaded mission, with the
+    # airframe both use; the plant adds the eq (28) bias of the seed.
+    spawn = reference_spawn(m.reference, load_airframe(settings.airframe))
+    plant = ["sitl", *common, "--spawn", spawn_text(spawn), "--url", f"udpout:127.0.0.1:{hil}",
+             "--log", str(run_dir / "plant.npz")]
+    plant += ["--no-noise"] if settings.seed is None else ["--seed", str(settings.seed)]
+    return {"controller": ctrl, "plant": plant}
+
+
+def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
+    from mavlink_bridge.gcs import GcsError, GroundStation
+
+    n_items = len(case.mission.items)
+    ports = free_udp_ports(3)
+    argvs = _argvs(case, settings, run_dir, ports)
+    res.facts["commands"] = [" ".join(["tailsitter", *argvs[k]]) for k in ("controller", "plant")]
+    sup = Supervisor(run_dir, tail_lines=2)
     deadline = time.monotonic() + settings.timeout
 
     def alive() -> None:
-        for name, p in procs.items():
-            if p.poll() is not None:
-                raise FlightError(f"the {name} process exited with code {p.returncode}: {_tail(errs[name])}")
+        sup.check()
         if time.monotonic() > deadline:
             raise FlightError(f"not finished within the {settings.timeout:g} s wall-time timeout "
-                              f"(mission items reached: {len(gcs.reached)} of {len(m.items)})")
-
-    def left() -> float:
-        return max(0.1, deadline - time.monotonic())
+                              f"(mission items reached: {len(gcs.reached)} of {n_items})")
 
     try:
-        for name, argv in (("controller", ctrl_argv), ("plant", plant_argv)):
-            with errs[name].open("w") as err:
-                procs[name] = subprocess.Popen([sys.executable, "-m", "tailsitter.cli", *argv], env=env,
-                                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                               stderr=err, preexec_fn=_pdeathsig)
-        hb = gcs.recv(lambda msg: msg.get_type() == "HEARTBEAT", min(15.0, left()), alive)
-        if hb is None:
-            alive()  # the timeout, or a process that died, says so
-            raise FlightError("no autopilot HEARTBEAT within 15 s")
-        gcs.upload(m.items, alive)
-        while True:  # arming is denied until the plant's states arrive
-            result = gcs.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), alive)
-            if result == mavlink.MAV_RESULT_ACCEPTED:
-                break
-            gcs.recv(lambda msg: False, 0.2, alive)  # wait, reading what arrives
-            if time.monotonic() > deadline - 0.3:
-                raise FlightError(f"arming refused: {_enum_name('MAV_RESULT', result)}{gcs.last_text()}")
-        if settings.start == "set-mode":  # MAVSDK's start_mission(): PX4 Auto (4) / Mission (4)
-            cmd, params = mavlink.MAV_CMD_DO_SET_MODE, (1.0, 4.0, 4.0)
-        else:  # QGroundControl's "Start Mission"
-            cmd, params = mavlink.MAV_CMD_MISSION_START, (0.0, 0.0)
-        result = gcs.command(cmd, params, alive)
-        if result != mavlink.MAV_RESULT_ACCEPTED:
-            raise FlightError(f"mission start ({_enum_name('MAV_CMD', cmd)}) refused: "
-                              f"{_enum_name('MAV_RESULT', result)}{gcs.last_text()}")
-        last_seq = m.items[-1].seq
-
-        def finished(msg) -> bool:
-            kind = msg.get_type()
-            if kind == "MISSION_CURRENT":
-                return msg.mission_state == mavlink.MISSION_STATE_COMPLETE
-            return kind == "MISSION_ITEM_REACHED" and msg.seq == last_seq
-
-        end = None
-        while end is None:
-            end = gcs.recv(finished, left(), alive)
-            if end is None:
-                alive()
-        res.facts["end"] = "MISSION_CURRENT COMPLETE" if end.get_type() == "MISSION_CURRENT" else \
-            f"MISSION_ITEM_REACHED {last_seq}"
+        gcs = GroundStation(f"udpin:127.0.0.1:{ports[1]}", alive=alive)
+    except OSError as exc:
+        raise FlightError(f"cannot listen on UDP 127.0.0.1:{ports[1]}: {exc}") from None
+    try:
+        for name in ("controller", "plant"):
+            sup.start(name, argvs[name])
+        res.facts["end"] = gcs.fly_mission(case.mission.items, deadline, settings.start,
+                                           end_on_last_item=True)
+    except (ChildDied, GcsError) as exc:
+        raise FlightError(str(exc)) from None
     finally:
-        _stop([procs[k] for k in ("plant", "controller") if k in procs])
+        sup.stop(STOP_ORDER, timeout=10.0)
         gcs.close()
     res.facts["items_reached"] = list(gcs.reached)  # MISSION_ITEM_REACHED seqs in arrival order
     res.facts["statustext"] = gcs.statustexts
-    for name in ("plant", "controller"):
-        code = procs[name].returncode
-        if code not in (0, -signal.SIGTERM):
-            raise FlightError(f"the {name} process exited with code {code}: {_tail(errs[name])}")
+    failed = sup.failure(STOP_ORDER)
+    if failed is not None:
+        raise FlightError(failed)
     _measure(case, settings, run_dir, res)
 
 
 def _measure(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
     """Tracking numbers from the plant's log (docs/conventions.md, "Tracking error")."""
+    import numpy as np
+
+    from controller.flat import flat_state
+    from tailsitter.simulate import tracking_mse
+
     log = run_dir / "plant.npz"
     if not log.exists():
         raise FlightError(f"the plant wrote no log ({log})")
@@ -613,6 +452,8 @@ def run(cases: list[Case], settings: Settings, jobs: int = 1,
         on_result: Callable[[Result], None] | None = None) -> list[Result]:
     """Fly every case (``jobs`` at a time); results in the order of ``cases``."""
     # The numba kernels compile here, once, not in the first flight's processes (docs/performance.md).
+    from tailsitter.warmup import warm
+
     warm(lambda m: print(f"tailsitter regress: {m}", file=sys.stderr, flush=True))
     lock = threading.Lock()
 

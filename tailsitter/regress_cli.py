@@ -1,5 +1,8 @@
 """``tailsitter regress``: fly missions over MAVLink with each allocated controller, check the
-tracking against stored bounds, print a table, write JUnit XML (tailsitter/regress.py, docs/regress.md)."""
+tracking against stored bounds, print a table, write JUnit XML (tailsitter/regress.py, docs/regress.md).
+
+Cheap to import (``tailsitter --help`` registers it): ``tailsitter.regress`` imports its heavy parts
+(numpy, pymavlink, the flat maps, the references) where they are used."""
 
 from __future__ import annotations
 
@@ -12,9 +15,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from controller.registry import CONTROLLER_NAMES
+from controller.catalog import CONTROLLER_NAMES
+from tailsitter import regress as rg
 from tailsitter.cliutil import UsageError, positive, positive_int, seed_arg
 from vehicle.airframe import load_airframe
+from vehicle.conventions import DEFAULT_CONTROL_RATE, period_usec
 
 
 def controllers_arg(text: str) -> list[str]:
@@ -27,8 +32,6 @@ def controllers_arg(text: str) -> list[str]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from tailsitter.regress import DEFAULT_BOUNDS, DEFAULT_MARGIN, DEFAULT_TIMEOUT, START_COMMANDS
-
     r = sub.add_parser("regress", help="scripted mission regressions: fly missions over MAVLink with each "
                        "allocated controller, check the tracking against stored bounds")
     r.add_argument("missions", nargs="*", metavar="MISSION",
@@ -36,25 +39,25 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "missions/files/*.plan)")
     r.add_argument("--controllers", type=controllers_arg, action="extend", default=None, metavar="A,B",
                    help="only these controllers (default: those table III allocates to each mission's path)")
-    r.add_argument("--bounds", type=Path, default=DEFAULT_BOUNDS,
+    r.add_argument("--bounds", type=Path, default=rg.DEFAULT_BOUNDS,
                    help="bounds file (default missions/files/bounds.toml)")
     r.add_argument("--update-bounds", action="store_true",
                    help="write bounds = measured x --margin (rounded up) for the cases flown, instead of "
                    "checking them")
-    r.add_argument("--margin", type=positive("margin"), default=DEFAULT_MARGIN,
-                   help=f"--update-bounds: bound = measured x MARGIN (default {DEFAULT_MARGIN:g})")
+    r.add_argument("--margin", type=positive("margin"), default=rg.DEFAULT_MARGIN,
+                   help=f"--update-bounds: bound = measured x MARGIN (default {rg.DEFAULT_MARGIN:g})")
     noise = r.add_mutually_exclusive_group()
     noise.add_argument("--seed", type=seed_arg, default=0,
                        help="seed of the eq (28) uncertainties (default 0)")
     noise.add_argument("--no-noise", action="store_true", help="no initial bias, no input perturbation")
     r.add_argument("--airframe", default=None, help="airframe TOML of plant and controller (default ux5)")
-    r.add_argument("--rate", type=positive("control rate"), default=250.0,
-                   help="control rate, Hz (default 250)")
-    r.add_argument("--start", choices=START_COMMANDS, default="mission-start",
+    r.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
+                   help=f"control rate, Hz (default {DEFAULT_CONTROL_RATE:g})")
+    r.add_argument("--start", choices=rg.START_COMMANDS, default="mission-start",
                    help="how the mission is started: MAV_CMD_MISSION_START (QGroundControl, default) or "
                    "DO_SET_MODE to PX4 Auto/Mission (MAVSDK)")
-    r.add_argument("--timeout", type=positive("timeout"), default=DEFAULT_TIMEOUT,
-                   help=f"wall-time limit of one flight, s (default {DEFAULT_TIMEOUT:g})")
+    r.add_argument("--timeout", type=positive("timeout"), default=rg.DEFAULT_TIMEOUT,
+                   help=f"wall-time limit of one flight, s (default {rg.DEFAULT_TIMEOUT:g})")
     r.add_argument("--jobs", type=positive_int("jobs"), default=1, help="flights in parallel (default 1)")
     r.add_argument("--log-dir", type=Path, default=None,
                    help="folder for each flight's logs (default runs/regress-TIME-PID)")
@@ -66,11 +69,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_regress(args: argparse.Namespace) -> int:
-    from missions import regress as rg
-
     try:
-        if abs(1e6 / args.rate - round(1e6 / args.rate)) > 1e-6:
-            raise UsageError(f"--rate {args.rate:g}: the control period must be a whole number of µs")
+        period_usec(args.rate)
+    except ValueError:
+        raise UsageError(f"--rate {args.rate:g}: the control period must be a whole number of µs") from None
+    try:
         af = load_airframe(args.airframe)
         files = [rg.resolve_mission(m) for m in args.missions] or rg.shipped_missions()
         missions = [rg.load_mission(f, af) for f in files]

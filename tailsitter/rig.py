@@ -1,45 +1,64 @@
 """Starting the real plant and controller processes on free ports (tests and benchmarks).
 
 Nothing here fakes the wire: ``Rig`` runs ``tailsitter sitl`` and ``tailsitter controller`` as
-subprocesses on 127.0.0.1 and hands out the URLs a ground station uses to reach them.
+subprocesses on 127.0.0.1 (``tailsitter.supervisor``) and hands out the URLs a ground station uses
+to reach them.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import socket
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
+from tailsitter.supervisor import Supervisor, free_udp_ports, tailsitter
+
+__all__ = ["Rig", "free_udp_ports", "plant_argv", "tailsitter"]
 
 
-def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct UDP ports free on 127.0.0.1 right now."""
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-        ports.append(s.getsockname()[1])
-    for s in socks:
-        s.close()
-    return ports
+def plant_argv(plant_args: tuple[str, ...]) -> list[str]:
+    """``tailsitter sitl`` options, with a ``--path NAME`` or ``--mission FILE`` among them turned into
+    the ``--spawn`` of that reference's start (and, for a mission, ``--home`` of its file unless
+    given), as ``tailsitter launch`` does: the plant itself knows only a spawn state."""
+    args = list(plant_args)
+    opts = {}
+    for opt in ("--path", "--mission", "--home", "--airframe"):
+        if opt in args:
+            i = args.index(opt)
+            opts[opt] = args[i + 1]
+            if opt in ("--path", "--mission"):
+                del args[i:i + 2]
+    if "--path" not in opts and "--mission" not in opts:
+        return args
+    from missions.paths import get_path
+    from tailsitter.launch import home_arg, reference_spawn, spawn_text
+    from vehicle.airframe import load_airframe
 
+    af = load_airframe(opts.get("--airframe"))
+    if "--mission" in opts:
+        from missions.missionfile import read_mission_file
+        from missions.reference import build_reference
 
-def tailsitter(*argv: str) -> list[str]:
-    return [sys.executable, "-m", "tailsitter.cli", *argv]
+        home = home_arg(opts["--home"]) if "--home" in opts else None
+        mission = read_mission_file(Path(opts["--mission"]), home)
+        if home is not None:
+            mission.home = home
+        else:
+            h = mission.home
+            args += ["--home", f"{h.lat!r},{h.lon!r},{h.alt!r}"]
+        ref = build_reference(mission.items, mission.home, af)
+    else:
+        ref = get_path(opts["--path"])
+    return args + ["--spawn", spawn_text(reference_spawn(ref, af))]
 
 
 class Rig:
     """A plant and a controller process wired together on free ports.
 
     ``gcs_url`` / ``api_url`` are where a ground station listens (``udpin:...``); ``hil_url`` is
-    the controller's HIL endpoint. ``plant_args`` / ``controller_args`` are extra CLI options;
-    ``plant=False`` starts the controller alone (``start_plant`` later).
+    the controller's HIL endpoint. ``plant_args`` / ``controller_args`` are extra CLI options
+    (``plant_args`` may name a ``--path`` or ``--mission``: see ``plant_argv``); ``plant=False``
+    starts the controller alone (``start_plant`` later).
     """
 
     def __init__(self, controller_args: tuple[str, ...] = (), plant_args: tuple[str, ...] = (),
@@ -52,32 +71,27 @@ class Rig:
         self.hil_url = f"udpin:127.0.0.1:{self.hil_port}"
         self.plant_log = self.dir / "plant.npz"
         self.controller_stats = self.dir / "controller.json"
-        self.plant_args = plant_args
-        env = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
-        self.env = env
-        self.controller = subprocess.Popen(
-            tailsitter("controller", "--hil-url", self.hil_url, "--gcs-url", f"udpout:127.0.0.1:{gcs}",
-                       "--api-url", f"udpout:127.0.0.1:{api}", "--stats", str(self.controller_stats),
-                       *controller_args),
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            stderr=(self.dir / "controller.err").open("w"), env=env)
-        self.plant: subprocess.Popen | None = None
+        self.plant_args = plant_argv(plant_args)
+        self.children = Supervisor(self.dir)
+        self.controller = self.children.start(
+            "controller", ["controller", "--hil-url", self.hil_url, "--gcs-url", f"udpout:127.0.0.1:{gcs}",
+                           "--api-url", f"udpout:127.0.0.1:{api}", "--stats", str(self.controller_stats),
+                           *controller_args])
+        self.plant = None
         if plant:
             self.start_plant()
 
     def start_plant(self, url: str | None = None) -> None:
-        self.plant = subprocess.Popen(
-            tailsitter("sitl", "--url", url or f"udpout:127.0.0.1:{self.hil_port}", "--log",
-                       str(self.plant_log), *self.plant_args),
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            stderr=(self.dir / "plant.err").open("w"), env=self.env)
+        self.plant = self.children.start(
+            "plant", ["sitl", "--url", url or f"udpout:127.0.0.1:{self.hil_port}",
+                      "--log", str(self.plant_log), *self.plant_args])
 
     def stop(self, timeout: float = 10.0) -> None:
-        from tailsitter.launch import stop_processes
-
-        stop_processes([p for p in (self.plant, self.controller) if p is not None], timeout)
+        self.children.stop(["plant", "controller"], timeout)
 
     def log(self) -> dict:
+        import numpy as np
+
         data = np.load(self.plant_log)
         out = {k: data[k] for k in data.files if k != "summary"}
         out["summary"] = json.loads(str(data["summary"]))
@@ -87,7 +101,7 @@ class Rig:
         return json.loads(self.controller_stats.read_text())
 
     def stderr(self, which: str) -> str:
-        return (self.dir / f"{which}.err").read_text()
+        return self.children.err(which).read_text()
 
     def __enter__(self) -> Rig:
         return self

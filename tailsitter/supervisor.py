@@ -1,0 +1,153 @@
+"""Starting, watching and stopping the application's child processes: one implementation for
+``tailsitter launch``, ``tailsitter regress`` and the tests' and benchmarks' ``tailsitter.rig.Rig``.
+
+* A child is a ``tailsitter`` subcommand run by this interpreter (``python -m tailsitter.cli``)
+  with MAVLink 2 framing and unbuffered output, stdin and stdout closed, stderr to a file; on Linux
+  it is started with PR_SET_PDEATHSIG = SIGTERM, so it dies with its parent even when the parent is
+  killed outright (no orphan keeps a UDP port).
+* Stopping is SIGTERM (the plant writes its log, the controller its statistics, both exit 0), then
+  SIGKILL for a child still running after the timeout; children are stopped one after the other in
+  the order given (the plant first, so it writes its log while the link is still up).
+* A child that exits on its own is reported with its exit code and the last lines of its stderr.
+* Free UDP ports on 127.0.0.1 never include the defaults 14550 (QGroundControl), 14540 (MAVSDK) and
+  4560 (the HIL link), so runs on free ports work beside a ground station or a default launch.
+
+Nothing here imports numpy or the bridge: cheap to import.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Iterable
+from pathlib import Path
+
+RESERVED_PORTS = frozenset({14550, 14540, 4560})
+PR_SET_PDEATHSIG = 1
+CLEAN_EXITS = (0, -signal.SIGTERM, -signal.SIGINT)  # exited by itself with 0, or stopped by a signal we sent
+
+
+class ChildDied(RuntimeError):
+    """A child process exited before it was asked to: the one-line reason."""
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports free on 127.0.0.1 right now, none of the defaults (RESERVED_PORTS)."""
+    while True:
+        socks, ports = [], []
+        try:
+            for _ in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", 0))
+                ports.append(s.getsockname()[1])
+        finally:
+            for s in socks:
+                s.close()
+        if not RESERVED_PORTS & set(ports):
+            return ports
+
+
+def tailsitter(*argv: str) -> list[str]:
+    """The command line running ``tailsitter ARGV...`` with this interpreter."""
+    return [sys.executable, "-m", "tailsitter.cli", *argv]
+
+
+def child_env() -> dict[str, str]:
+    return dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
+
+
+def _pdeathsig() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:  # not Linux: the child outlives a parent killed outright
+        pass
+
+
+def spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
+    """Start ``tailsitter ARGV...`` with its stderr in ``err_path`` (see the module docstring)."""
+    with err_path.open("w") as err:
+        return subprocess.Popen(tailsitter(*argv), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=err, env=child_env(), preexec_fn=_pdeathsig)
+
+
+def stop(procs: Iterable[subprocess.Popen | None], timeout: float = 5.0) -> None:
+    """Stop each process in order: SIGTERM if it is running, wait up to ``timeout`` s, then SIGKILL."""
+    for p in procs:
+        if p is None:
+            continue
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def tail(path: Path, n: int = 3) -> str:
+    """The last ``n`` non-blank lines of a child's stderr file, joined by `` | `` ("" if unreadable)."""
+    try:
+        lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return " | ".join(lines[-n:])
+
+
+class Supervisor:
+    """The named children of one run, their stderr files in ``log_dir`` (``NAME.err``).
+
+    ``check()`` raises ``ChildDied`` for a child that has exited; ``stop()`` stops them (by default
+    in the reverse order of their start); ``failure()`` then names one that did not exit cleanly.
+    Used as a context manager, it stops them on leaving.
+    """
+
+    def __init__(self, log_dir: Path, tail_lines: int = 3) -> None:
+        self.log_dir = Path(log_dir)
+        self.tail_lines = tail_lines
+        self.children: dict[str, subprocess.Popen] = {}
+
+    def err(self, name: str) -> Path:
+        return self.log_dir / f"{name}.err"
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        """Start ``tailsitter ARGV...`` as child ``name`` (a running child of that name is stopped first)."""
+        old = self.children.get(name)
+        if old is not None:
+            stop([old])
+        p = spawn(argv, self.err(name))
+        self.children[name] = p
+        return p
+
+    def reason(self, name: str) -> str:
+        p = self.children[name]
+        return f"the {name} process exited with code {p.returncode}: {tail(self.err(name), self.tail_lines)}"
+
+    def check(self) -> None:
+        """Raise ``ChildDied`` if any child has exited."""
+        for name, p in self.children.items():
+            if p.poll() is not None:
+                raise ChildDied(self.reason(name))
+
+    def stop(self, order: Iterable[str] | None = None, timeout: float = 5.0) -> None:
+        names = list(order) if order is not None else list(reversed(self.children))
+        names += [n for n in reversed(self.children) if n not in names]
+        stop([self.children[n] for n in names if n in self.children], timeout)
+
+    def failure(self, order: Iterable[str] | None = None) -> str | None:
+        """After ``stop()``: why the first child (in ``order``) that did not exit cleanly failed, or None."""
+        for name in order if order is not None else self.children:
+            p = self.children.get(name)
+            if p is not None and p.returncode is not None and p.returncode not in CLEAN_EXITS:
+                return self.reason(name)
+        return None
+
+    def __enter__(self) -> Supervisor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

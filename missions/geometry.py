@@ -6,12 +6,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from missions.items import (
     GLOBAL_FRAMES,
     LOCAL_SCALE,
-    MAV_FRAME_LOCAL_ENU,
-    MAV_FRAME_LOCAL_NED,
     RELATIVE_FRAMES,
     MissionItem,
 )
@@ -25,9 +24,9 @@ def item_position(item: MissionItem, home: Home) -> np.ndarray:
     if item.frame in GLOBAL_FRAMES + RELATIVE_FRAMES:
         alt = item.z if item.frame in GLOBAL_FRAMES else home.alt + item.z
         return np.array(ned_to_enu(*geodetic_to_ned(item.lat, item.lon, alt, home)))
-    if item.frame == MAV_FRAME_LOCAL_ENU:
+    if item.frame == mavlink.MAV_FRAME_LOCAL_ENU:
         return np.array([item.x / LOCAL_SCALE, item.y / LOCAL_SCALE, item.z])
-    assert item.frame == MAV_FRAME_LOCAL_NED
+    assert item.frame == mavlink.MAV_FRAME_LOCAL_NED
     return np.array(ned_to_enu(item.x / LOCAL_SCALE, item.y / LOCAL_SCALE, item.z))
 
 

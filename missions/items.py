@@ -13,27 +13,27 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20.common import (  # noqa: F401 - re-exported: the commands and frames used here
+    MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_NAV_LOITER_TURNS,
+    MAV_CMD_NAV_LOITER_UNLIM,
+    MAV_CMD_NAV_WAYPOINT,
+    MAV_FRAME_GLOBAL,
+    MAV_FRAME_GLOBAL_INT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    MAV_FRAME_LOCAL_ENU,
+    MAV_FRAME_LOCAL_NED,
+    MAV_FRAME_MISSION,
+    MAV_MISSION_TYPE_MISSION,
+)
 
-# MAV_CMD numbers this project understands (see missions/reference.py for their meaning).
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_LOITER_UNLIM = 17
-MAV_CMD_NAV_LOITER_TURNS = 18
-MAV_CMD_DO_CHANGE_SPEED = 178
-
-# MAV_FRAME numbers.
-MAV_FRAME_GLOBAL = 0
-MAV_FRAME_LOCAL_NED = 1
-MAV_FRAME_MISSION = 2
-MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
-MAV_FRAME_LOCAL_ENU = 4
-MAV_FRAME_GLOBAL_INT = 5
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 GLOBAL_FRAMES = (MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT)  # z is altitude AMSL
 RELATIVE_FRAMES = (MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)  # z above home
 LOCAL_FRAMES = (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_ENU)  # x, y in metres * 1e4
 POSITION_FRAMES = GLOBAL_FRAMES + RELATIVE_FRAMES + LOCAL_FRAMES
 
-MAV_MISSION_TYPE_MISSION = 0
 LOCAL_SCALE = 1e4  # MISSION_ITEM_INT local frames: x, y = metres * 1e4
 
 _INT32 = (-(2**31), 2**31 - 1)
@@ -51,17 +51,13 @@ class MissionError(ValueError):
 
 def command_name(command: int) -> str:
     """``MAV_CMD_...`` name of a command number from pymavlink's common dialect, or its number."""
-    from pymavlink.dialects.v20 import common
-
-    entry = common.enums["MAV_CMD"].get(command)
+    entry = mavlink.enums["MAV_CMD"].get(command)
     return entry.name if entry is not None and not entry.name.endswith("ENUM_END") else str(command)
 
 
 def frame_name(frame: int) -> str:
     """``MAV_FRAME_...`` name of a frame number, or its number."""
-    from pymavlink.dialects.v20 import common
-
-    entry = common.enums["MAV_FRAME"].get(frame)
+    entry = mavlink.enums["MAV_FRAME"].get(frame)
     return entry.name if entry is not None and not entry.name.endswith("ENUM_END") else str(frame)
 
 
@@ -184,4 +180,4 @@ def check_sequence(items: list[MissionItem] | tuple[MissionItem, ...]) -> None:
             raise MissionError(it.seq, f"out of sequence: expected seq {first + i} at position {i}")
         if it.mission_type != MAV_MISSION_TYPE_MISSION:
             raise MissionError(it.seq, f"mission_type {it.mission_type} is not a flight mission "
-                               "(MAV_MISSION_TYPE_MISSION = 0)")
+                               f"(MAV_MISSION_TYPE_MISSION = {MAV_MISSION_TYPE_MISSION})")

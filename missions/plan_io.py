@@ -21,23 +21,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
-from missions.items import (
-    GLOBAL_FRAMES,
-    LOCAL_FRAMES,
-    LOCAL_SCALE,
-    MAV_CMD_NAV_WAYPOINT,
-    MAV_FRAME_GLOBAL,
-    MissionError,
-    MissionItem,
-)
+from missions.items import GLOBAL_FRAMES, LOCAL_FRAMES, LOCAL_SCALE, MissionError, MissionItem
 from vehicle.geodesy import Home
 
 WPL_HEADER = "QGC WPL 110"
 # NAV commands whose params 5-7 are a position (waypoint, loiters, RTL-free land/take-off, ...)
-POSITION_COMMANDS = (16, 17, 18, 19, 21, 22, 31, 82, 84, 85)
-PLAN_FIRMWARE_PX4 = 12
-PLAN_VEHICLE_TYPE = 19  # MAV_TYPE 19: two-rotor tailsitter VTOL
+POSITION_COMMANDS = (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOITER_UNLIM,
+                     mavlink.MAV_CMD_NAV_LOITER_TURNS, mavlink.MAV_CMD_NAV_LOITER_TIME,
+                     mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LOITER_TO_ALT,
+                     mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT, mavlink.MAV_CMD_NAV_VTOL_TAKEOFF,
+                     mavlink.MAV_CMD_NAV_VTOL_LAND)
+PLAN_FIRMWARE_PX4 = mavlink.MAV_AUTOPILOT_PX4
+PLAN_VEHICLE_TYPE = mavlink.MAV_TYPE_VTOL_DUOROTOR  # 19: two-rotor tailsitter VTOL
 
 
 class MissionFileError(ValueError):
@@ -205,8 +202,8 @@ def waypoints_text(mission: Mission) -> str:
     h = mission.home
     lines = [WPL_HEADER]
     lines += [f"# {c}" for c in mission.comments]
-    lines.append("\t".join(["0", "1", str(MAV_FRAME_GLOBAL), str(MAV_CMD_NAV_WAYPOINT), "0", "0", "0", "0",
-                            f"{h.lat:.7f}", f"{h.lon:.7f}", repr(float(h.alt)), "1"]))
+    lines.append("\t".join(["0", "1", str(mavlink.MAV_FRAME_GLOBAL), str(mavlink.MAV_CMD_NAV_WAYPOINT),
+                            "0", "0", "0", "0", f"{h.lat:.7f}", f"{h.lon:.7f}", repr(float(h.alt)), "1"]))
     for i, it in enumerate(mission.items, start=1):
         if it.frame in LOCAL_FRAMES:
             a, b = f"{it.x / LOCAL_SCALE:.4f}", f"{it.y / LOCAL_SCALE:.4f}"
@@ -315,9 +312,8 @@ def mission_from_path(name: str, home: Home | None = None, dt: float = 1.0) -> M
     of the leg's straight-line length over ``dt`` (computed from the rounded positions), so the
     time allocation puts sample k at t = k dt.
     """
-    from missions.items import MAV_CMD_DO_CHANGE_SPEED, MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_MISSION
+    from missions.geometry import enu_to_latlon_e7, item_position, psi_to_yaw_deg
     from missions.paths import get_path
-    from missions.reference import enu_to_latlon_e7, item_position, psi_to_yaw_deg
 
     home = home if home is not None else Home()
     path = get_path(name)
@@ -331,15 +327,16 @@ def mission_from_path(name: str, home: Home | None = None, dt: float = 1.0) -> M
     for k in range(n + 1):
         s = path.sigma(k * dt)
         lat, lon, z = enu_to_latlon_e7(s.p[0], home)
-        wp = MissionItem(seq=0, frame=MAV_FRAME_GLOBAL_RELATIVE_ALT, command=MAV_CMD_NAV_WAYPOINT,
+        wp = MissionItem(seq=0, frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                         command=mavlink.MAV_CMD_NAV_WAYPOINT,
                          param4=f32(psi_to_yaw_deg(float(s.psi[0]))), x=lat, y=lon, z=f32(z))
         here = item_position(wp, home)
         if prev is not None:
             leg_speed = f32(float(np.linalg.norm(here - prev)) / dt)
             if leg_speed != speed:
-                items.append(MissionItem(seq=len(items), frame=MAV_FRAME_MISSION,
-                                         command=MAV_CMD_DO_CHANGE_SPEED, param1=1.0, param2=leg_speed,
-                                         param3=-1.0))
+                items.append(MissionItem(seq=len(items), frame=mavlink.MAV_FRAME_MISSION,
+                                         command=mavlink.MAV_CMD_DO_CHANGE_SPEED, param1=1.0,
+                                         param2=leg_speed, param3=-1.0))
                 speed = leg_speed
                 first_speed = first_speed or leg_speed
         items.append(MissionItem(**{**wp.as_dict(), "seq": len(items)}))
@@ -365,14 +362,3 @@ def read_mission(path: str | Path) -> Mission:
     if head.startswith("QGC WPL"):
         return read_waypoints(p)
     raise MissionFileError(f"{p}: neither a QGroundControl .plan (JSON) nor a QGC WPL 110 file")
-
-
-def write_mission(path: str | Path, mission: Mission) -> None:
-    """Write by suffix: ``.plan`` or ``.waypoints``."""
-    p = Path(path)
-    if p.suffix == ".plan":
-        write_plan(p, mission)
-    elif p.suffix == ".waypoints":
-        write_waypoints(p, mission)
-    else:
-        raise MissionFileError(f"{p}: unknown mission file suffix (use .plan or .waypoints)")

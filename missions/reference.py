@@ -32,6 +32,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from controller.flat import FlatOutput
 from missions.feasibility import check_feasible
@@ -45,10 +46,6 @@ from missions.geometry import (
     yaw_deg_to_psi,
 )
 from missions.items import (
-    MAV_CMD_DO_CHANGE_SPEED,
-    MAV_CMD_NAV_LOITER_TURNS,
-    MAV_CMD_NAV_LOITER_UNLIM,
-    MAV_CMD_NAV_WAYPOINT,
     MissionError,
     MissionItem,
     check_sequence,
@@ -73,8 +70,8 @@ STRETCH_FACTORS = (1.25, 1.5)  # leg-time factors tried when the mission at its 
 VEL_FREE_LEG = TAU_C  # s: a waypoint next to a leg this short keeps the spline's free velocity
 PSI_SAMPLE_DT = 1.0  # s: yaw knots inside a leg flown with heading along the path (NaN yaw)
 
-SUPPORTED_COMMANDS = (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_LOITER_TURNS,
-                      MAV_CMD_DO_CHANGE_SPEED)
+SUPPORTED_COMMANDS = (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOITER_UNLIM,
+                      mavlink.MAV_CMD_NAV_LOITER_TURNS, mavlink.MAV_CMD_DO_CHANGE_SPEED)
 
 
 # ---- the reference ------------------------------------------------------------------------------
@@ -282,7 +279,7 @@ class _KnotPlanner:
     def plan(self, fly: list[MissionItem]) -> _KnotPlan:
         for it in fly:
             _check_supported(it, self.end_circle)
-            if it.command == MAV_CMD_DO_CHANGE_SPEED:
+            if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
                 self.change_speed(it)
                 continue
             if it.autocontinue == 0:
@@ -292,7 +289,7 @@ class _KnotPlanner:
             if self.open_loiter is not None:
                 self.leave_loiter(self.open_loiter, pos)
                 self.open_loiter = None
-            if it.command == MAV_CMD_NAV_WAYPOINT:
+            if it.command == mavlink.MAV_CMD_NAV_WAYPOINT:
                 self.waypoint(it, pos)
             else:
                 self.loiter(it, pos)
@@ -360,7 +357,7 @@ class _KnotPlanner:
         t_in = self.knots[-1].t + self.leg_time(entry, it)
         self.knots.append(_Knot(t_in, entry, heading, None, self.speed, False,
                                 self.speed * np.array([math.cos(heading), math.sin(heading), 0.0])))
-        if it.command == MAV_CMD_NAV_LOITER_UNLIM:
+        if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM:
             self.knots[-1].seq = it.seq
             self.reached[it.seq] = t_in
             self.end_circle = _EndCircle(center, radius, direction, it.seq, ph_in, self.speed)

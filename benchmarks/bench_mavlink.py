@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from tailsitter.rig import free_udp_ports, tailsitter  # noqa: E402
+from tailsitter.supervisor import free_udp_ports, tailsitter  # noqa: E402
 
 STATE = dict(time_usec=0, attitude_quaternion=[0.7, 0.1, -0.1, 0.7], rollspeed=0.1, pitchspeed=-0.2,
              yawspeed=0.3, lat=473977420, lon=85455940, alt=488000, vx=1500, vy=200, vz=-100,

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 from controller.catalog import CONTROLLER_NAMES, allocation_error
 from mavlink_bridge.link import LinkError, parse_url
 from missions.catalog import DEFAULT_PATH, PATH_NAMES
-from tailsitter.cliutil import UsageError, positive, seed_arg
+from tailsitter.cliutil import UsageError, positive, seed_arg, wire_rate
 from tailsitter.supervisor import ChildDied, Supervisor
 from vehicle.airframe import Airframe, load_airframe
 from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE, STATE_NAMES, period_usec
@@ -68,8 +68,13 @@ def spawn_arg(text: str) -> tuple[float, ...]:
 
 
 def spawn_text(xi) -> str:
-    """The ``--spawn`` argument of a state (12 values, written exactly: repr round-trips)."""
+    """The ``--spawn`` value of a state (12 values, written exactly: repr round-trips)."""
     return ",".join(repr(float(v)) for v in xi)
+
+
+def spawn_option(xi) -> str:
+    """``--spawn=VALUES`` (one word: a first value like ``-2e-15`` is not taken for an option)."""
+    return f"--spawn={spawn_text(xi)}"
 
 
 def reference_spawn(reference: Reference, airframe: Airframe) -> tuple[float, ...]:
@@ -101,7 +106,7 @@ def _common(p: argparse.ArgumentParser, reference: bool = True) -> None:
                          help="fly this mission: a QGroundControl .plan or a QGC WPL 110 .waypoints "
                          "file (row 0 = home); its home is used unless --home is given")
     p.add_argument("--airframe", default=None, help="airframe TOML (default ux5)")
-    p.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
+    p.add_argument("--rate", type=wire_rate, default=DEFAULT_CONTROL_RATE,
                    help=f"control rate in Hz (default {DEFAULT_CONTROL_RATE:g})")
     p.add_argument("--home", type=home_arg, default=None,
                    help="home LAT,LON,ALT (default: " + ("the mission file's, else " if reference else "")
@@ -120,7 +125,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _noise(s)
     s.add_argument("--spawn", type=spawn_arg, default=DEFAULT_SPAWN, metavar="X,Y,Z,PSI,PHI,THETA[,VX,VY,VZ]",
                    help="the launcher's state (paper frame: ENU m, rad, m/s; optionally ,WX,WY,WZ in rad/s; "
-                   "left-out values 0); the eq (28) bias of --seed is added (default: the start of the "
+                   "left-out values 0; write --spawn=-1,... for a negative X); the eq (28) bias of --seed is "
+                   "added (default: the start of the "
                    f"ascending-turn path, {', '.join(f'{v:.4g}' for v in DEFAULT_SPAWN)})")
     s.add_argument("--url", type=url_arg, default=f"udpout:{DEFAULT_HIL}",
                    help=f"where the controller listens (default udpout:{DEFAULT_HIL})")
@@ -195,7 +201,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     return run_plant(proc, args.log, args.json)
 
 
-def _check_rate(rate: float) -> None:
+def _check_rate(rate: float) -> None:  # --rate is checked by its type (wire_rate); kept for callers
     try:
         period_usec(rate)
     except ValueError:
@@ -372,7 +378,7 @@ def _child_argvs(args: argparse.Namespace, plan: LaunchPlan) -> dict[str, list[s
     if plan.realtime is not None:
         ctrl += ["--realtime"]
     plant = ["sitl", *common, "--url", f"udpout:{hil}", "--log", str(plan.plant_log),
-             "--spawn", spawn_text(reference_spawn(plan.reference, plan.airframe))]
+             spawn_option(reference_spawn(plan.reference, plan.airframe))]
     plant += ["--no-noise"] if plan.seed is None else ["--seed", str(plan.seed)]
     if plan.realtime is not None:
         plant += ["--realtime", repr(plan.realtime)]
@@ -428,7 +434,7 @@ def _fly_scripted(args: argparse.Namespace, plan: LaunchPlan, sup: Supervisor, g
             raise GcsError(f"the mission did not finish within {wall_limit:g} s")
 
     gcs.alive = alive
-    gcs.fly_mission(plan.items, until, heartbeat_timeout=10.0)
+    gcs.fly_mission(plan.items, until)  # HEARTBEAT within 15 s (a dead child is reported at once)
 
 
 def _run(args: argparse.Namespace, plan: LaunchPlan, gcs: GroundStation | None,

@@ -322,7 +322,7 @@ def fly(case: Case, settings: Settings) -> Result:
 
 def _argvs(case: Case, settings: Settings, run_dir: Path, ports: list[int]) -> dict[str, list[str]]:
     """The controller's and the plant's command lines; the plant's launcher at the mission's start."""
-    from tailsitter.launch import reference_spawn, spawn_text
+    from tailsitter.launch import reference_spawn, spawn_option
 
     m = case.mission
     home = m.mission.home
@@ -338,7 +338,7 @@ def _argvs(case: Case, settings: Settings, run_dir: Path, ports: list[int]) -> d
     # Xi[sigma_d(0)] of the reference the controller builds from the uploaded mission, with the
     # airframe both use; the plant adds the eq (28) bias of the seed.
     spawn = reference_spawn(m.reference, load_airframe(settings.airframe))
-    plant = ["sitl", *common, "--spawn", spawn_text(spawn), "--url", f"udpout:127.0.0.1:{hil}",
+    plant = ["sitl", *common, spawn_option(spawn), "--url", f"udpout:127.0.0.1:{hil}",
              "--log", str(run_dir / "plant.npz")]
     plant += ["--no-noise"] if settings.seed is None else ["--seed", str(settings.seed)]
     return {"controller": ctrl, "plant": plant}

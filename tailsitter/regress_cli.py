@@ -17,9 +17,9 @@ from pathlib import Path
 
 from controller.catalog import CONTROLLER_NAMES
 from tailsitter import regress as rg
-from tailsitter.cliutil import UsageError, positive, positive_int, seed_arg
+from tailsitter.cliutil import UsageError, positive, positive_int, seed_arg, wire_rate
 from vehicle.airframe import load_airframe
-from vehicle.conventions import DEFAULT_CONTROL_RATE, period_usec
+from vehicle.conventions import DEFAULT_CONTROL_RATE
 
 
 def controllers_arg(text: str) -> list[str]:
@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="seed of the eq (28) uncertainties (default 0)")
     noise.add_argument("--no-noise", action="store_true", help="no initial bias, no input perturbation")
     r.add_argument("--airframe", default=None, help="airframe TOML of plant and controller (default ux5)")
-    r.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
+    r.add_argument("--rate", type=wire_rate, default=DEFAULT_CONTROL_RATE,
                    help=f"control rate, Hz (default {DEFAULT_CONTROL_RATE:g})")
     r.add_argument("--start", choices=rg.START_COMMANDS, default="mission-start",
                    help="how the mission is started: MAV_CMD_MISSION_START (QGroundControl, default) or "
@@ -69,10 +69,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_regress(args: argparse.Namespace) -> int:
-    try:
-        period_usec(args.rate)
-    except ValueError:
-        raise UsageError(f"--rate {args.rate:g}: the control period must be a whole number of µs") from None
     try:
         af = load_airframe(args.airframe)
         files = [rg.resolve_mission(m) for m in args.missions] or rg.shipped_missions()

@@ -31,7 +31,7 @@ def plant_argv(plant_args: tuple[str, ...]) -> list[str]:
     if "--path" not in opts and "--mission" not in opts:
         return args
     from missions.paths import get_path
-    from tailsitter.launch import home_arg, reference_spawn, spawn_text
+    from tailsitter.launch import home_arg, reference_spawn, spawn_option
     from vehicle.airframe import load_airframe
 
     af = load_airframe(opts.get("--airframe"))
@@ -49,7 +49,7 @@ def plant_argv(plant_args: tuple[str, ...]) -> list[str]:
         ref = build_reference(mission.items, mission.home, af)
     else:
         ref = get_path(opts["--path"])
-    return args + ["--spawn", spawn_text(reference_spawn(ref, af))]
+    return args + [spawn_option(reference_spawn(ref, af))]
 
 
 class Rig:

@@ -163,3 +163,23 @@ def test_plant_heartbeat_states_launcher_and_resend(tmp_path):
     assert plant.returncode == 0, plant.stderr.read()
     log = np.load(tmp_path / "p.npz")
     assert log["xi"].shape == (3, 12) and np.array_equal(log["xi"][0], log["launch_state"])
+
+
+@pytest.mark.parametrize("seed", [None, 3])
+def test_plant_starts_at_its_spawn_state_plus_the_seed_bias(tmp_path, seed):
+    """``--spawn`` is the launcher's state; the plant adds the eq (28) bias of ``--seed`` to it, as the
+    in-process loop does to Xi[sigma_d(0)] (tailsitter.simulate.initial_state)."""
+    from tailsitter.launch import reference_spawn, spawn_option
+    from tailsitter.simulate import initial_state
+
+    ref = get_path("acrobatic-turn")
+    spawn = reference_spawn(ref, AF)
+    port, = free_udp_ports(1)
+    noise = ["--no-noise"] if seed is None else ["--seed", str(seed)]
+    r = subprocess.run(tailsitter("sitl", "--url", f"udpout:127.0.0.1:{port}", spawn_option(spawn),
+                                  *noise, "--steps", "0", "--log", str(tmp_path / "p.npz")),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    log = np.load(tmp_path / "p.npz")
+    assert np.array_equal(log["launch_state"], initial_state(ref, AF, seed))
+    assert log["xi"].shape == (0, 12)

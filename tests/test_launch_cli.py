@@ -5,6 +5,7 @@ import os
 import re
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -173,3 +174,37 @@ def test_mission_files_home_row_and_the_legacy_reading(tmp_path):
     r = subprocess.run(tailsitter("launch", "--mission", str(bad)), capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and "COMMAND must be an integer" in r.stderr
+
+
+def test_sitl_takes_a_spawn_state_not_a_reference():
+    r = subprocess.run(tailsitter("sitl", "--path", "landing"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "unrecognized arguments: --path" in r.stderr
+    for bad in ("1,2,3", "0,0,0,0,0,0,nan", "0,0,0,0,0,0,1,2,3,4", "a,b,c,d,e,f"):
+        r = subprocess.run(tailsitter("sitl", "--spawn", bad), capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and "spawn must be 6, 9 or 12 finite numbers" in r.stderr, bad
+
+
+def test_spawn_argument_and_default():
+    from controller.flat import flat_state
+    from missions.paths import get_path
+    from tailsitter.launch import DEFAULT_SPAWN, reference_spawn, spawn_arg, spawn_option, spawn_text
+    from vehicle.airframe import load_airframe
+
+    assert spawn_arg("1,2,3,0.1,0.2,0.3") == (1.0, 2.0, 3.0, 0.1, 0.2, 0.3) + (0.0,) * 6
+    assert spawn_arg("1,2,3,0,0,0,15,0,0") == (1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 15.0) + (0.0,) * 5
+    af = load_airframe()
+    xi0 = reference_spawn(get_path("landing"), af)
+    assert spawn_arg(spawn_text(xi0)) == xi0  # written exactly
+    assert spawn_option((-1.0,) + xi0[1:]).startswith("--spawn=-1.0,")  # one word: not an option
+    # a bare plant sits where a bare controller's default path starts
+    start = flat_state(get_path("ascending-turn").sigma(0.0), af)
+    assert max(abs(a - b) for a, b in zip(DEFAULT_SPAWN, start)) < 1e-12
+
+
+def test_cli_modules_import_no_compiled_code():
+    code = ("import sys, tailsitter.launch, tailsitter.regress_cli; "
+            "heavy = ('numba', 'scipy', 'matplotlib', 'numpy', 'controller.registry', 'controller.flat', "
+            "'missions.paths', 'missions.reference', 'sitl.plant', 'vehicle.kernels'); "
+            "print([m for m in heavy if m in sys.modules])")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr

@@ -152,9 +152,9 @@ def test_help_and_usage_errors_load_no_heavy_library(argv: list[str]) -> None:
         "from tailsitter import cli\n"
         f"try:\n    rc = cli.main({argv!r})\nexcept SystemExit as e:\n    rc = e.code\n"
         f"heavy = sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))\n"
-        "print(rc, heavy)\n"
+        "print('RESULT', rc, heavy)\n"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
-    rc, heavy = r.stdout.strip().split(" ", 1)
+    _, rc, heavy = r.stdout.strip().splitlines()[-1].split(" ", 2)
     assert heavy == "[]", f"tailsitter {' '.join(argv)} imported {heavy}"
     assert int(rc) == (0 if argv == ["--help"] else 2), r.stderr

@@ -36,8 +36,9 @@ from typing import Protocol
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-# Loaded at start: controller.dfl imports python-control, which takes ~2 s: too long to happen
-# inside a ground station's mission upload (the first DFL singularity check, ``check_mission``).
+# Loaded at start: controller.dfl loads scipy and its compiled kernels (~2.5 s measured here): too
+# long to happen inside a ground station's mission upload (the first DFL singularity check,
+# ``check_mission``, would pay it).
 import controller.dfl  # noqa: F401
 from controller.catalog import allocation_error
 from controller.flat import FlatOutput, SingularFlatMapError, flat_input, flat_state

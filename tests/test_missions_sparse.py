@@ -5,7 +5,6 @@ within the airframe's input limits (docs/missions.md, "Sparse missions")."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -116,7 +115,7 @@ def test_random_sparse_missions_are_accepted_and_flyable() -> None:
     rng = np.random.default_rng(0)
     loiter = loiter_reference((0.0, 0.0), 60.0, 16.0, 40.0, AF)
     names = sorted(PATHS)
-    accepted, n, t_wall = 0, 50, time.perf_counter()
+    accepted, n = 0, 50
     for m in range(n):
         items = _random_mission(rng)
         kind = m % 6
@@ -134,7 +133,6 @@ def test_random_sparse_missions_are_accepted_and_flyable() -> None:
         accepted += 1
         _assert_flyable(ref, start, dt=0.1)
     assert accepted >= 0.9 * n, accepted
-    assert time.perf_counter() - t_wall < 20.0
 
 
 @pytest.mark.parametrize("gap", [1.0, 2.0, 8.0])

@@ -519,7 +519,7 @@ def test_item_from_a_mission_item_int_off_the_wire() -> None:
 
 @pytest.mark.parametrize("name", ["ascending-turn", "take-off"])
 def test_closed_loop_flight_of_a_mission_matches_the_analytic_path(name: str) -> None:
-    """CSFL flying the reference rebuilt from the .plan (with the eq-28 bias, seed 0) tracks as it
+    """CSFL flying the reference rebuilt from the .plan (with the eq (28) bias, seed 0) tracks as it
     does on the analytic path: the same MSE to 1 %."""
     from controller.registry import make_controller
     from tailsitter.simulate import simulate

@@ -7,8 +7,16 @@ downloads, COMMAND_LONG with COMMAND_ACK (resent with an incremented confirmatio
 long STATUSTEXTs reassembled from their chunks (``statustexts``). Every MISSION_ITEM_REACHED
 (``reached``) and MISSION_CURRENT (``progress``) is remembered whatever is being waited for.
 
+A ``udpin`` URL is bound without SO_REUSEADDR (mavutil sets it; on Linux a second socket that sets
+it too would bind the same port and take this one's datagrams): a port in use is an ``OSError``.
+
+``wait_heartbeat`` is the start handshake (docs/launcher.md): the autopilot is ready at its first
+HEARTBEAT whose ``system_status`` is not MAV_STATE_BOOT; BOOT heartbeats say "alive, starting" and
+keep the wait going with no fixed limit (``on_boot`` is called at the first), ended only by a
+silence of ``SILENCE_S`` s, the overall ``START_LIMIT_S`` or ``alive`` raising (a dead child).
+
 ``fly_mission`` is the scripted flight of ``launch`` and ``regress``: wait for the autopilot's
-HEARTBEAT, upload (refused, incomplete or legacy MISSION_REQUEST: an error), arm (repeated every
+ready HEARTBEAT, upload (refused, incomplete or legacy MISSION_REQUEST: an error), arm (repeated every
 0.2 s while DENIED, i.e. until the plant's first states have arrived), start with
 MAV_CMD_MISSION_START (QGroundControl's "Start Mission") or DO_SET_MODE to PX4 Auto/Mission
 (MAVSDK's ``start_mission``), and wait for MISSION_CURRENT ``mission_state`` COMPLETE (or
@@ -19,6 +27,7 @@ MISSION_ITEM_REACHED of the last item). ``alive``, if given, is called between r
 from __future__ import annotations
 
 import os
+import socket
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -39,6 +48,8 @@ PX4_MAIN_MODE_AUTO, PX4_AUTO_SUB_MODE_MISSION = 4, 4  # PX4's custom modes (not 
 START_COMMANDS = ("mission-start", "set-mode")
 RETRY_RESULTS = (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
 POLL_S = 0.1
+SILENCE_S = 60.0  # s without any HEARTBEAT (BOOT or not) after which a starting autopilot is given up
+START_LIMIT_S = 600.0  # s from the start of the wait to the ready HEARTBEAT, whatever it says
 
 
 class GcsError(RuntimeError):
@@ -57,6 +68,8 @@ class GroundStation:
         os.environ["MAVLINK20"] = "1"
         self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=GCS_COMPID,
                                                dialect="common")
+        if url.startswith(("udpin:", "udp:")):
+            _exclusive(self.conn)
         self.mav = self.conn.mav
         self.ts, self.tc = target_system, target_component
         self.alive = alive
@@ -133,13 +146,42 @@ class GroundStation:
                 return None
             self.recv("STATUSTEXT", left)
 
-    def wait_heartbeat(self, timeout: float = 10.0) -> Any:
-        m = self.recv("HEARTBEAT", timeout, cond=self._from_target)
-        if m is None:
-            if self.alive is not None:
-                self.alive()  # a dead process or a passed deadline says so first
-            raise GcsError(f"no autopilot HEARTBEAT within {timeout:g} s")
-        return m
+    def wait_heartbeat(self, timeout: float = SILENCE_S, on_boot: Callable[[Any], None] | None = None,
+                       start_limit: float = START_LIMIT_S) -> Any:
+        """The autopilot's first ready HEARTBEAT (``system_status`` not MAV_STATE_BOOT).
+
+        ``timeout``: s to the first HEARTBEAT of any kind; while BOOT heartbeats keep coming (none
+        more than ``SILENCE_S`` s apart) the wait goes on up to ``start_limit`` s in all, calling
+        ``on_boot(msg)`` at the first. ``alive`` is called at least every 0.1 s (a dead child)."""
+        t0 = last = time.monotonic()
+        booting = None
+        while True:
+            if booting is None:
+                deadline = t0 + min(timeout, start_limit)
+            else:
+                deadline = min(last + SILENCE_S, t0 + start_limit)
+            left = deadline - time.monotonic()
+            m = self.recv("HEARTBEAT", max(0.0, left), cond=self._from_target) if left > 0 else None
+            if m is None:
+                if self.alive is not None:
+                    self.alive()  # a dead process or a passed deadline says so first
+                raise GcsError(self._no_ready(booting, time.monotonic() - t0, timeout, start_limit))
+            if m.system_status != mavlink.MAV_STATE_BOOT:
+                return m
+            last = time.monotonic()
+            if booting is None:
+                booting = m
+                if on_boot is not None:
+                    on_boot(m)
+
+    @staticmethod
+    def _no_ready(booting: Any, waited: float, timeout: float, start_limit: float) -> str:
+        if booting is None:
+            return f"no autopilot HEARTBEAT within {min(timeout, start_limit):g} s"
+        if waited >= start_limit - 0.05:
+            return f"the autopilot was still booting (MAV_STATE_BOOT) after the {start_limit:g} s start limit"
+        return (f"the autopilot went silent while booting: no HEARTBEAT for {SILENCE_S:g} s "
+                f"(after {waited:.0f} s)")
 
     def command(self, command: int, *params: float, timeout: float = 2.0, retries: int = 3) -> int:
         """COMMAND_LONG ``command``; its COMMAND_ACK result (resent up to ``retries`` times, the
@@ -283,10 +325,16 @@ class GroundStation:
                 raise GcsError("the mission did not finish in time "
                                f"(mission items reached: {len(self.reached)})")
 
-    def fly_mission(self, items: list[MissionItem], until: float, start: str = "mission-start",
-                    end_on_last_item: bool = False, heartbeat_timeout: float = 15.0) -> str:
-        """The scripted flight (module docstring) within ``until`` (time.monotonic()); how it ended."""
-        self.wait_heartbeat(min(heartbeat_timeout, max(0.1, until - time.monotonic())))
+    def fly_mission(self, items: list[MissionItem], limit: float, start: str = "mission-start",
+                    end_on_last_item: bool = False, on_boot: Callable[[Any], None] | None = None,
+                    on_ready: Callable[[Any], None] | None = None) -> str:
+        """The scripted flight (module docstring): the start handshake (``wait_heartbeat``, with
+        ``on_boot``; ``on_ready`` is called with the ready HEARTBEAT), then upload, arm, start and
+        the end within ``limit`` s of wall time from the ready HEARTBEAT on; how it ended."""
+        hb = self.wait_heartbeat(SILENCE_S, on_boot)
+        if on_ready is not None:
+            on_ready(hb)
+        until = time.monotonic() + limit
         self.upload(items, timeout=5.0, check=True)
         self.arm_when_ready(until)
         cmd, params = self.start_command(start)
@@ -295,3 +343,19 @@ class GroundStation:
             raise GcsError(f"mission start ({enum_name('MAV_CMD', cmd)}) refused: "
                            f"{enum_name('MAV_RESULT', result)}{self.last_text()}")
         return self.wait_mission_end(until, items[-1].seq if end_on_last_item else None)
+
+
+def _exclusive(conn: Any) -> None:
+    """Re-bind a mavutil ``udpin`` connection's socket without SO_REUSEADDR (``OSError`` if the port
+    is held by another socket, with or without it)."""
+    host, port = conn.port.getsockname()
+    conn.port.close()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    sock.setblocking(False)
+    conn.port = sock
+    conn.fd = sock.fileno()

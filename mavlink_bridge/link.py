@@ -57,7 +57,8 @@ class Link:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         try:
             if self.endpoint.kind == "udpin":
-                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                # No SO_REUSEADDR: on Linux two UDP sockets that both set it may bind one port, and
+                # the second then takes the first one's datagrams (one HIL port, one pair).
                 self.sock.bind((self.endpoint.host, self.endpoint.port))
                 self.peer: tuple[str, int] | None = None
             else:

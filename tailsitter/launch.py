@@ -28,10 +28,16 @@ from vehicle.geodesy import Home
 if TYPE_CHECKING:
     from controller.base import Reference
     from mavlink_bridge.gcs import GroundStation
+    from mavlink_bridge.node import Autopilot
     from missions.items import MissionItem
     from missions.plan_io import Mission
+    from tailsitter.boot import BootAnnouncer
 
 DEFAULT_HIL = "127.0.0.1:4560"
+BOOT_LINE = "tailsitter controller: booting"  # its first stderr line, once it holds the HIL port
+# ``tailsitter launch`` without --controller: the first of these table III allows on the path (RIM,
+# the cheaper inverse; the Psi family where it is not singular, else Theta; CSFL flies every path).
+DEFAULT_CONTROLLERS = ("psi-dfl-rim", "theta-dfl-rim", "csfl")
 DEFAULT_GCS = "udpout:127.0.0.1:14550"
 DEFAULT_API = "udpout:127.0.0.1:14540"
 # The spawn state of a bare ``tailsitter sitl``: the start of the default path (ascending turn),
@@ -83,6 +89,28 @@ def reference_spawn(reference: Reference, airframe: Airframe) -> tuple[float, ..
     from tailsitter.simulate import initial_state
 
     return tuple(float(v) for v in initial_state(reference, airframe, None))
+
+
+def default_controller(path: str | None) -> str:
+    """The controller ``launch`` flies when none is given: the first of DEFAULT_CONTROLLERS table III
+    allows on ``path`` (csfl, allowed everywhere, for a mission whose path is not known)."""
+    if path is None or path not in PATH_NAMES:
+        return "csfl"
+    return next(c for c in DEFAULT_CONTROLLERS if allocation_error(c, path) is None)
+
+
+def check_hil_port(port: int) -> None:
+    """``UsageError`` "HIL port N is in use: ..." if a controller (or anything) holds it now."""
+    from tailsitter.boot import HilPortInUse, bind_hil
+
+    try:
+        sock = bind_hil(f"udpin:127.0.0.1:{port}")
+    except HilPortInUse as exc:
+        raise UsageError(str(exc)) from None
+    except LinkError:
+        return  # not "in use": the controller reports it
+    if sock is not None:
+        sock.close()
 
 
 def url_arg(text: str) -> str:
@@ -165,7 +193,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     la = sub.add_parser("launch", help="start plant and controller, fly a mission, stop both, summarise")
     _common(la)
     _noise(la)
-    la.add_argument("--controller", default="open-loop", choices=CONTROLLER_NAMES, metavar="NAME")
+    la.add_argument("--controller", default=None, choices=CONTROLLER_NAMES, metavar="NAME",
+                    help=f"controller: {', '.join(CONTROLLER_NAMES)} (default: the first of "
+                    f"{', '.join(DEFAULT_CONTROLLERS)} that table III allows on the path; csfl for a "
+                    "mission of no known path)")
     la.add_argument("--duration", type=positive("duration"), default=None,
                     help="flight length in s (default: the reference's)")
     la.add_argument("--interactive", action="store_true",
@@ -181,7 +212,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="the flight's MCAP log (default LOG_DIR/flight.mcap); the ground-station link's "
                     "telemetry log goes beside it as FILE.tlog")
     la.add_argument("--timeout", type=positive("timeout"), default=None,
-                    help="scripted flight: give up after this many s of wall time")
+                    help="scripted flight: give up after this many s of wall time from the controller's "
+                    "ready heartbeat (default max(60, 20 x duration); the start itself waits as long as "
+                    "the controller lives and says it is booting)")
     la.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     la.set_defaults(func=cmd_launch)
 
@@ -193,9 +226,10 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     af = load_airframe(args.airframe)
     seed = None if args.no_noise else args.seed
     _check_rate(args.rate)
+    spool = args.log.parent if args.log is not None and args.log.parent.is_dir() else None
     try:
         proc = PlantProcess(af, args.spawn, args.url, args.rate, args.physics_rate, seed, args.home or Home(),
-                            args.realtime, args.resend_timeout, args.steps)
+                            args.realtime, args.resend_timeout, args.steps, spool_dir=spool)
     except (ValueError, LinkError) as exc:
         raise UsageError(str(exc)) from None
     return run_plant(proc, args.log, args.json)
@@ -210,7 +244,35 @@ def _check_rate(rate: float) -> None:  # --rate is checked by its type (wire_rat
 
 # -- controller ----------------------------------------------------------------------------------
 def cmd_controller(args: argparse.Namespace) -> int:
-    from mavlink_bridge.node import Autopilot, AutopilotConfig, run_autopilot
+    # Its first act, before the compiled laws are imported: hold the HIL port (a port in use is
+    # refused now) and send BOOT heartbeats while importing (tailsitter/boot.py, docs/launcher.md).
+    from tailsitter.boot import BootAnnouncer, HilPortInUse, port_in_use_message
+
+    try:
+        boot = BootAnnouncer(args.hil_url, (args.gcs_url, args.api_url)).start()
+    except LinkError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        ap = _autopilot(args, boot)
+    except LinkError as exc:
+        if "in use" in str(exc) and not isinstance(exc, HilPortInUse):  # lost the port in the hand-over
+            exc = HilPortInUse(port_in_use_message(parse_url(args.hil_url).port, exc))
+        raise UsageError(str(exc)) from None
+    finally:
+        boot.stop()  # the node's loop sends STANDBY next
+    from mavlink_bridge.node import run_autopilot
+
+    return run_autopilot(ap, args.stats)
+
+
+def _autopilot(args: argparse.Namespace, boot: BootAnnouncer) -> Autopilot:
+    """Import the node and the compiled laws (while ``boot`` announces), then build the Autopilot on
+    the HIL port ``boot`` held."""
+    for opt, path in (("--log", args.log), ("--tlog", args.tlog)):
+        if path is not None and not path.parent.is_dir():
+            raise UsageError(f"{opt} {path}: folder {path.parent} does not exist")
+    _check_rate(args.rate)
+    from mavlink_bridge.node import Autopilot, AutopilotConfig
     from tailsitter.flightlog import FlightLog
 
     cfg = AutopilotConfig(
@@ -219,22 +281,18 @@ def cmd_controller(args: argparse.Namespace) -> int:
         gcs_urls=(args.gcs_url, args.api_url), realtime=args.realtime, duration=args.duration,
         mission_timeout=args.mission_timeout, tlog=args.tlog,
     )
-    for opt, path in (("--log", args.log), ("--tlog", args.tlog)):
-        if path is not None and not path.parent.is_dir():
-            raise UsageError(f"{opt} {path}: folder {path.parent} does not exist")
-    _check_rate(args.rate)
     log = None
     if args.log is not None:
         log = FlightLog(args.log, metadata={"process": "tailsitter controller", "controller": cfg.controller,
                                             "path": cfg.path or ""})
+    boot.release_hil()
     try:
-        ap = Autopilot(cfg, log)
-    except LinkError as exc:
+        return Autopilot(cfg, log)
+    except LinkError:
         if log is not None:  # no flight: no log left behind
             log.close()
             args.log.unlink(missing_ok=True)
-        raise UsageError(str(exc)) from None
-    return run_autopilot(ap, args.stats)
+        raise
 
 
 # -- launch ----------------------------------------------------------------------------------------
@@ -335,10 +393,14 @@ def _prepare(args: argparse.Namespace) -> LaunchPlan:
     _check_rate(args.rate)
     if not 0 < args.hil_port < 65536:
         raise UsageError(f"--hil-port {args.hil_port} is out of range 1..65535")
+    path = (args.path or DEFAULT_PATH) if args.mission is None else Path(args.mission).stem
+    if args.controller is None:
+        args.controller = default_controller(path)
     if args.mission is None:
-        why = allocation_error(args.controller, args.path or DEFAULT_PATH)
+        why = allocation_error(args.controller, path)
         if why is not None:
             raise UsageError(why.split(";")[0])
+    check_hil_port(args.hil_port)
     mission = _mission(args)
     home = mission.home if mission is not None else (args.home or Home())
     ref = _reference(args, af, mission)
@@ -407,8 +469,16 @@ def _warm() -> None:
     warm(lambda m: print(f"tailsitter launch: {m}", file=sys.stderr, flush=True))
 
 
-def _wait_interactive(args: argparse.Namespace, plan: LaunchPlan, sup: Supervisor) -> None:
-    """Real time, for a ground station: until Ctrl-C / SIGTERM (KeyboardInterrupt) or a child dies."""
+def _say(text: str) -> None:
+    print(f"tailsitter launch: {text}", file=sys.stderr, flush=True)
+
+
+def _wait_interactive(args: argparse.Namespace, plan: LaunchPlan, sup: Supervisor,
+                      argvs: dict[str, list[str]]) -> None:
+    """Real time, for a ground station: the plant once the controller holds its HIL port, then
+    until Ctrl-C / SIGTERM (KeyboardInterrupt) or a child dies."""
+    sup.wait_line("controller", BOOT_LINE)
+    sup.start("plant", argvs["plant"])
     ch = sup.children
     print(f"tailsitter launch: plant (pid {ch['plant'].pid}) and controller "
           f"(pid {ch['controller'].pid}) running in real time (x{plan.realtime:g}); "
@@ -421,20 +491,46 @@ def _wait_interactive(args: argparse.Namespace, plan: LaunchPlan, sup: Superviso
         time.sleep(0.2)
 
 
-def _fly_scripted(args: argparse.Namespace, plan: LaunchPlan, sup: Supervisor, gcs: GroundStation) -> None:
-    """Heartbeat, upload, arm, start, wait for the mission's end (mavlink_bridge.gcs.fly_mission)."""
+class _StartPlant:
+    """The start handshake's callbacks: the plant starts at the controller's first heartbeat (it
+    holds the HIL port by then: no states sent to another pair's controller), a progress line while
+    it boots, the start time when it is ready."""
+
+    def __init__(self, sup: Supervisor, argv: list[str]) -> None:
+        self.sup, self.argv, self.t0 = sup, argv, time.monotonic()
+        self.ready_s: float | None = None
+
+    def _plant(self) -> None:
+        if "plant" not in self.sup.children:
+            self.sup.start("plant", self.argv)
+
+    def boot(self, hb: object) -> None:
+        self._plant()
+        _say(f"controller (pid {self.sup.children['controller'].pid}) is booting (MAV_STATE_BOOT, "
+             f"{time.monotonic() - self.t0:.1f} s after its start): loading the compiled laws; waiting")
+
+    def ready(self, hb: object) -> None:
+        self._plant()
+        self.ready_s = time.monotonic() - self.t0
+        _say(f"controller ready ({self.ready_s:.1f} s after its start)")
+
+
+def _fly_scripted(args: argparse.Namespace, plan: LaunchPlan, sup: Supervisor, gcs: GroundStation,
+                  argvs: dict[str, list[str]]) -> None:
+    """The start handshake (the plant starts at the controller's first heartbeat), then upload,
+    arm, start, wait for the mission's end (mavlink_bridge.gcs.fly_mission)."""
     from mavlink_bridge.gcs import GcsError
 
     wall_limit = args.timeout or max(60.0, 20.0 * plan.duration)
-    until = time.monotonic() + wall_limit
+    start = _StartPlant(sup, argvs["plant"])
 
     def alive() -> None:
         sup.check()
-        if time.monotonic() > until:
+        if start.ready_s is not None and time.monotonic() > start.t0 + start.ready_s + wall_limit:
             raise GcsError(f"the mission did not finish within {wall_limit:g} s")
 
     gcs.alive = alive
-    gcs.fly_mission(plan.items, until)  # HEARTBEAT within 15 s (a dead child is reported at once)
+    gcs.fly_mission(plan.items, wall_limit, on_boot=start.boot, on_ready=start.ready)
 
 
 def _run(args: argparse.Namespace, plan: LaunchPlan, gcs: GroundStation | None,
@@ -449,11 +545,10 @@ def _run(args: argparse.Namespace, plan: LaunchPlan, gcs: GroundStation | None,
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         sup.start("controller", argvs["controller"])
-        sup.start("plant", argvs["plant"])
         if gcs is None:
-            _wait_interactive(args, plan, sup)
+            _wait_interactive(args, plan, sup, argvs)
         else:
-            _fly_scripted(args, plan, sup, gcs)
+            _fly_scripted(args, plan, sup, gcs, argvs)
     except KeyboardInterrupt:
         interrupted = True
     except ChildDied as exc:

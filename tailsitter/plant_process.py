@@ -19,6 +19,8 @@ mission's reference, Xi[sigma_d(0)]), plus the eq (28) initial bias of ``seed`` 
 
 The log (``.npz``): per released control step k, t = k / control_rate, the true state xi (before
 the step), the input u applied (as received, before noise and limits) and the HIL round trip (s).
+It is spooled to disk as the plant flies (``tailsitter.steplog``): the process's memory does not
+grow with the flight's length.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import json
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +38,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavlink_bridge import wire
 from mavlink_bridge.link import Link
 from sitl.plant import Plant
+from tailsitter.steplog import StepLog
 from vehicle.airframe import Airframe
 from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE, period_usec
 from vehicle.dynamics import GimbalLockError, NonFiniteError, xi_dot
@@ -62,6 +65,12 @@ def launch_state(spawn, seed: int | None) -> np.ndarray:
     return PAPER_EQ28.sample_initial_state(xi, rng_state)
 
 
+def _nan_stat(fn, a: np.ndarray, *args: float) -> float:
+    """``fn(a, *args)`` in µs ignoring NaNs; NaN (no warning) when all are NaN."""
+    finite = a[np.isfinite(a)]
+    return float(fn(finite, *args) * 1e6) if len(finite) else float("nan")
+
+
 @dataclass
 class PlantStats:
     steps: int = 0  # released control steps flown
@@ -75,10 +84,10 @@ class PlantStats:
     release_usec: int | None = None
     flight_wall_s: float = 0.0
     diverged: str | None = None
-    rtt: list[float] = field(default_factory=list)
 
-    def summary(self, control_rate: float) -> dict:
-        rtt = np.array(self.rtt) if self.rtt else np.array([np.nan])
+    def summary(self, control_rate: float, rtt: np.ndarray | None = None) -> dict:
+        """The counts, rates and the round-trip median / p99 of ``rtt`` (s per step; NaN = none)."""
+        has_rtt = rtt is not None and len(rtt) > 0
         return {
             "steps": self.steps,
             "held_steps": self.held_steps,
@@ -93,8 +102,8 @@ class PlantStats:
             "steps_per_s": self.steps / self.flight_wall_s if self.flight_wall_s > 0 else None,
             "realtime_factor": (self.steps / control_rate) / self.flight_wall_s
             if self.flight_wall_s > 0 else None,
-            "rtt_median_us": float(np.nanmedian(rtt) * 1e6) if self.rtt else None,
-            "rtt_p99_us": float(np.nanpercentile(rtt, 99) * 1e6) if self.rtt else None,
+            "rtt_median_us": _nan_stat(np.nanmedian, rtt) if has_rtt else None,
+            "rtt_p99_us": _nan_stat(np.nanpercentile, rtt, 99) if has_rtt else None,
             "diverged": self.diverged,
         }
 
@@ -114,6 +123,7 @@ class PlantProcess:
         speed: float | None = None,
         resend_timeout: float = 0.05,
         max_steps: int | None = None,
+        spool_dir: Path | None = None,
     ) -> None:
         self.airframe = airframe
         self.home = home or Home()
@@ -138,9 +148,7 @@ class PlantProcess:
         self._applied_usec = -1  # time_usec of the newest answer applied
         self._late = None
         self.k = 0  # simulated step index: time_usec = k * period_us
-        self.log_t: list[float] = []
-        self.log_xi: list[np.ndarray] = []
-        self.log_u: list[np.ndarray] = []
+        self.log = StepLog(spool_dir)  # per released step, on disk (module docstring)
         self._next_hb = 0.0
 
     # -- messages -------------------------------------------------------------------------
@@ -210,10 +218,7 @@ class PlantProcess:
             if not armed:
                 u = np.zeros(4)
             k_ref = (self.k * self.period_us - self.stats.release_usec) // self.period_us
-            self.log_t.append(k_ref * self.dt)
-            self.log_xi.append(self.plant.xi.copy())
-            self.log_u.append(u)
-            self.stats.rtt.append(rtt)
+            self.log.append(k_ref * self.dt, self.plant.xi, u, rtt)
             try:
                 self.plant.step(u, self.dt)
             except (NonFiniteError, GimbalLockError) as exc:
@@ -316,17 +321,12 @@ class PlantProcess:
         self._apply(_Held(), float("nan"))
 
     # -- output ---------------------------------------------------------------------------
+    def summary(self) -> dict:
+        return self.stats.summary(self.control_rate, self.log.column("rtt"))
+
     def write_log(self, path: Path) -> None:
-        summary = self.stats.summary(self.control_rate)
-        np.savez(
-            path,
-            t=np.array(self.log_t),
-            xi=np.array(self.log_xi).reshape(-1, 12),
-            u=np.array(self.log_u).reshape(-1, 4),
-            rtt=np.array(self.stats.rtt),
-            launch_state=self.launch_state,
-            summary=json.dumps(summary),
-        )
+        """The ``.npz`` log: t, xi, u, rtt, launch_state, summary (JSON), as ``np.savez`` wrote it."""
+        self.log.write_npz(path, launch_state=self.launch_state, summary=json.dumps(self.summary()))
 
 
 def run_plant(proc: PlantProcess, log: Path | None, stats_json: bool = False) -> int:
@@ -353,8 +353,8 @@ def run_plant(proc: PlantProcess, log: Path | None, stats_json: bool = False) ->
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         if log is not None:
             proc.write_log(log)
-        summary = proc.stats.summary(proc.control_rate)
         if stats_json:
-            print(json.dumps(summary), flush=True)
+            print(json.dumps(proc.summary()), flush=True)
         proc.link.close()
+        proc.log.close()
     return code

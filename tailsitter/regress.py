@@ -43,7 +43,7 @@ if TYPE_CHECKING:
 
 DEFAULT_BOUNDS = FILES_DIR / "bounds.toml"
 DEFAULT_MARGIN = 3.0
-DEFAULT_TIMEOUT = 120.0  # s of wall time per flight, start to end
+DEFAULT_TIMEOUT = 120.0  # s of wall time per flight, from the controller's ready heartbeat to the end
 MSE_KEYS = ("mse_p", "mse_v", "mse_q", "mse_omega")
 ERROR_KEYS = ("max_position_error", "final_position_error")
 METRICS = MSE_KEYS + ERROR_KEYS + ("dropped_steps",)
@@ -352,23 +352,32 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
     argvs = _argvs(case, settings, run_dir, ports)
     res.facts["commands"] = [" ".join(["tailsitter", *argvs[k]]) for k in ("controller", "plant")]
     sup = Supervisor(run_dir, tail_lines=2)
-    deadline = time.monotonic() + settings.timeout
+    started = time.monotonic()
+    ready: list[float] = []  # when the controller's ready HEARTBEAT came (the flight's clock starts)
 
     def alive() -> None:
         sup.check()
-        if time.monotonic() > deadline:
+        if ready and time.monotonic() > ready[0] + settings.timeout:
             raise FlightError(f"not finished within the {settings.timeout:g} s wall-time timeout "
                               f"(mission items reached: {len(gcs.reached)} of {n_items})")
+
+    def start_plant(hb: object) -> None:  # at the first heartbeat: the controller holds the HIL port
+        if "plant" not in sup.children:
+            sup.start("plant", argvs["plant"])
+
+    def on_ready(hb: object) -> None:
+        start_plant(hb)
+        ready.append(time.monotonic())
+        res.facts["start_s"] = round(ready[0] - started, 3)
 
     try:
         gcs = GroundStation(f"udpin:127.0.0.1:{ports[1]}", alive=alive)
     except OSError as exc:
         raise FlightError(f"cannot listen on UDP 127.0.0.1:{ports[1]}: {exc}") from None
     try:
-        for name in ("controller", "plant"):
-            sup.start(name, argvs[name])
-        res.facts["end"] = gcs.fly_mission(case.mission.items, deadline, settings.start,
-                                           end_on_last_item=True)
+        sup.start("controller", argvs["controller"])
+        res.facts["end"] = gcs.fly_mission(case.mission.items, settings.timeout, settings.start,
+                                           end_on_last_item=True, on_boot=start_plant, on_ready=on_ready)
     except (ChildDied, GcsError) as exc:
         raise FlightError(str(exc)) from None
     finally:

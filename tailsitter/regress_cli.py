@@ -57,7 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="how the mission is started: MAV_CMD_MISSION_START (QGroundControl, default) or "
                    "DO_SET_MODE to PX4 Auto/Mission (MAVSDK)")
     r.add_argument("--timeout", type=positive("timeout"), default=rg.DEFAULT_TIMEOUT,
-                   help=f"wall-time limit of one flight, s (default {rg.DEFAULT_TIMEOUT:g})")
+                   help="wall-time limit of one flight from its controller's ready heartbeat, s (default "
+                   f"{rg.DEFAULT_TIMEOUT:g}; the start waits as long as the controller lives and boots)")
     r.add_argument("--jobs", type=positive_int("jobs"), default=1, help="flights in parallel (default 1)")
     r.add_argument("--log-dir", type=Path, default=None,
                    help="folder for each flight's logs (default runs/regress-TIME-PID)")
@@ -106,7 +107,11 @@ def cmd_regress(args: argparse.Namespace) -> int:
 
     print(f"tailsitter regress: {len(cases)} flights ({args.jobs} at a time), logs in {log_dir}",
           file=sys.stderr, flush=True)
+    t0 = time.monotonic()
     results = rg.run(cases, settings, args.jobs, on_result=report)
+    wall = time.monotonic() - t0
+    print(f"tailsitter regress: {len(results)} flights in {wall:.1f} s of wall time ({args.jobs} at a time)",
+          file=sys.stderr, flush=True)
     code = 0 if all(r.status == "passed" for r in results) else 1
     if args.update_bounds:
         flown = [r for r in results if r.metrics is not None]

@@ -23,6 +23,8 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
+import time
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -35,21 +37,30 @@ class ChildDied(RuntimeError):
     """A child process exited before it was asked to: the one-line reason."""
 
 
+_GIVEN: set[int] = set()  # ports handed out by this process (parallel regressions never share one)
+_GIVEN_LOCK = threading.Lock()
+
+
 def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct UDP ports free on 127.0.0.1 right now, none of the defaults (RESERVED_PORTS)."""
-    while True:
-        socks, ports = [], []
-        try:
-            for _ in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", 0))
-                ports.append(s.getsockname()[1])
-        finally:
-            for s in socks:
-                s.close()
-        if not RESERVED_PORTS & set(ports):
-            return ports
+    """``n`` distinct UDP ports free on 127.0.0.1 right now, none of the defaults (RESERVED_PORTS) and
+    none handed out before by this process (threads picking ports at once get different ones)."""
+    with _GIVEN_LOCK:
+        while True:
+            socks, ports = [], []
+            try:
+                for _ in range(n):
+                    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                    socks.append(s)
+                    s.bind(("127.0.0.1", 0))
+                    ports.append(s.getsockname()[1])
+            finally:
+                for s in socks:
+                    s.close()
+            if not (RESERVED_PORTS | _GIVEN) & set(ports):
+                if len(_GIVEN) > 10000:
+                    _GIVEN.clear()
+                _GIVEN.update(ports)
+                return ports
 
 
 def tailsitter(*argv: str) -> list[str]:
@@ -132,6 +143,21 @@ class Supervisor:
         for name, p in self.children.items():
             if p.poll() is not None:
                 raise ChildDied(self.reason(name))
+
+    def wait_line(self, name: str, text: str, limit: float = 600.0, poll: float = 0.05) -> None:
+        """Wait until child ``name`` has written ``text`` to its stderr: as long as it lives (a
+        ``ChildDied`` at once when it exits), up to the generous safety ``limit`` s."""
+        deadline = time.monotonic() + limit
+        while True:
+            try:
+                if text in self.err(name).read_text(errors="replace"):
+                    return
+            except OSError:
+                pass
+            self.check()
+            if time.monotonic() > deadline:
+                raise ChildDied(f"the {name} process did not say {text!r} within {limit:g} s")
+            time.sleep(poll)
 
     def stop(self, order: Iterable[str] | None = None, timeout: float = 5.0) -> None:
         names = list(order) if order is not None else list(reversed(self.children))

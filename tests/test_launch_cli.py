@@ -116,7 +116,7 @@ def test_standalone_processes_reject_bad_input():
 
 def test_realtime_launch_with_speed_factor(tmp_path):
     argv = tailsitter("launch", "--realtime", "4", "--duration", "1", "--json", "--log-dir", str(tmp_path),
-                      *_ports())
+                      "--controller", "open-loop", *_ports())  # cheap enough for 4x real time under load
     r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)
@@ -133,7 +133,7 @@ FILES = Path(__file__).resolve().parents[1] / "missions" / "files"
 @pytest.mark.parametrize("name", ["ascending-turn.plan", "landing.waypoints"])
 def test_launch_flies_a_mission_file_and_logs_mcap_and_tlog(tmp_path, name):
     argv = tailsitter("launch", "--mission", str(FILES / name), "--duration", "1", "--no-noise", "--json",
-                      "--log-dir", str(tmp_path), *_ports())
+                      "--controller", "open-loop", "--log-dir", str(tmp_path), *_ports())
     r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)

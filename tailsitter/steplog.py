@@ -1,0 +1,92 @@
+"""The plant's per-step log, spooled to disk as it flies: memory stays flat however long the flight.
+
+Each released control step appends one row (t, xi[12], u[4], rtt) to a small in-memory buffer of
+``CHUNK_ROWS`` rows; a full buffer is written to an anonymous temporary file (float64, row-major,
+144 bytes a step) beside the final log. At the end ``write_npz`` streams the columns from that file
+into the same ``.npz`` as before (``t``, ``xi`` (N, 12), ``u`` (N, 4), ``rtt`` plus the extra
+arrays given, e.g. ``launch_state`` and ``summary``): an uncompressed zip of ``.npy`` members,
+written chunk by chunk (so neither flying nor writing holds the whole log), then renamed into
+place. ``np.load`` reads it as any ``np.savez`` file. The spool file has no name: nothing is left
+behind by a process that is killed.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+CHUNK_ROWS = 4096  # rows buffered in memory (4096 x 144 B = 576 KB)
+COLUMNS = {"t": (0, 1), "xi": (1, 13), "u": (13, 17), "rtt": (17, 18)}  # name -> column slice
+WIDTH = 18
+
+
+class StepLog:
+    """Rows of (t, xi, u, rtt) spooled to a temporary file in ``spool_dir`` (default: the system's)."""
+
+    def __init__(self, spool_dir: Path | str | None = None, chunk_rows: int = CHUNK_ROWS) -> None:
+        self._file = tempfile.TemporaryFile(dir=spool_dir, prefix="plant-log-")  # noqa: SIM115 - closed in close()
+        self._buf = np.empty((chunk_rows, WIDTH))
+        self._n_buf = 0
+        self.rows = 0  # rows logged in all
+
+    def append(self, t: float, xi: np.ndarray, u: np.ndarray, rtt: float) -> None:
+        row = self._buf[self._n_buf]
+        row[0] = t
+        row[1:13] = xi
+        row[13:17] = u
+        row[17] = rtt
+        self._n_buf += 1
+        self.rows += 1
+        if self._n_buf == len(self._buf):
+            self.flush()
+
+    def flush(self) -> None:
+        if self._n_buf:
+            self._file.write(self._buf[:self._n_buf].tobytes())
+            self._n_buf = 0
+
+    def _chunks(self):
+        """The logged rows, CHUNK_ROWS at a time (flushed first)."""
+        self.flush()
+        self._file.seek(0)
+        step = len(self._buf) * WIDTH * 8
+        while True:
+            data = self._file.read(step)
+            if not data:
+                break
+            yield np.frombuffer(data, dtype=np.float64).reshape(-1, WIDTH)
+        self._file.seek(0, os.SEEK_END)
+
+    def column(self, name: str) -> np.ndarray:
+        """One column over the whole flight (e.g. ``rtt`` for its median; 8 bytes a step)."""
+        a, b = COLUMNS[name]
+        parts = [c[:, a:b] for c in self._chunks()]
+        out = np.concatenate(parts) if parts else np.empty((0, b - a))
+        return out[:, 0] if b - a == 1 else out
+
+    def write_npz(self, path: Path | str, **extra: object) -> None:
+        """The whole log as ``path`` (.npz: t, xi, u, rtt and ``extra``), written atomically."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+                for name, (a, b) in COLUMNS.items():
+                    shape = (self.rows,) if b - a == 1 else (self.rows, b - a)
+                    with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                        np.lib.format.write_array_header_1_0(
+                            f, {"descr": "<f8", "fortran_order": False, "shape": shape})
+                        for chunk in self._chunks():
+                            f.write(np.ascontiguousarray(chunk[:, a:b]).tobytes())
+                for name, value in extra.items():
+                    with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                        np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+            tmp.replace(path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def close(self) -> None:
+        self._file.close()

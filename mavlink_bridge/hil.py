@@ -94,7 +94,7 @@ class HilService:
             self._psi = float(xi[3])
             self.xi, self.usec, self.last_usec = xi, usec, usec
             self.attitude = tuple(float(c) for c in msg.attitude_quaternion)  # type: ignore[attr-defined]
-            u = nav.control(usec, xi)
+            u = nav.compute(usec, xi)
         mode = MODE_CUSTOM | (MODE_AUTO if nav.in_mission else 0) | (MODE_ARMED if u is not None else 0)
         controls = wire.input_to_controls(u if u is not None else np.zeros(4), ap.controller_airframe)
         flags = 0 if ap.realtime else HIL_FLAG_LOCKSTEP
@@ -102,6 +102,7 @@ class HilService:
         self.last_answer = out.pack(ap.hil_link.mav)
         ap.hil_link.send_bytes(self.last_answer)
         self.stats.answered += 1
+        nav.finish_step()  # the answer left first: logging and progress are off the critical path
 
     def rebranch(self, target_psi: float) -> float:
         """Shift the heading branch by whole turns so that psi is within half a turn of

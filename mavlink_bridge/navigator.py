@@ -142,6 +142,7 @@ class Navigator:
         self._inflight: tuple | None = None  # (items, reference, t0) checked for an upload in flight
         self._deferred: dict | None = None  # a start/resume waiting on the loiter for a feasible join
         self._retrying = False
+        self._unfinished: tuple | None = None  # (flight, xi) of a computed step not yet finished
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -456,7 +457,16 @@ class Navigator:
 
     # -- the control step (one per plant state) ----------------------------------------------------
     def control(self, usec: int, xi: np.ndarray) -> np.ndarray | None:
-        """The input for the state at ``usec``; None while the actuators are not live."""
+        """The input for the state at ``usec``; None while the actuators are not live (``compute``
+        then ``finish_step``)."""
+        u = self.compute(usec, xi)
+        self.finish_step()
+        return u
+
+    def compute(self, usec: int, xi: np.ndarray) -> np.ndarray | None:
+        """The input for the state at ``usec`` and nothing else: the HIL service sends it, then calls
+        ``finish_step`` (the log, the mission progress, a join retry) off the critical path."""
+        self._unfinished = None
         if not self.live:
             return None
         f = self.flight
@@ -476,11 +486,20 @@ class Navigator:
             self.controller_errors += 1
             if self.controller_errors == 1:
                 self.port.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Controller error: {exc}"[:200])
+        self._unfinished = (f, xi)
+        return f.u
+
+    def finish_step(self) -> None:
+        """After the input of the last ``compute`` was sent: log the step, report progress, retry a
+        deferred join (from the next step on)."""
+        if self._unfinished is None:
+            return
+        f, xi = self._unfinished
+        self._unfinished = None
         if self.log is not None:
             self._log_step(f, xi)
         self._progress(f)
         self._retry(f)
-        return f.u
 
     def _rebranch(self, f: Flight, xi: np.ndarray) -> np.ndarray:
         """At the release: psi on the branch of the reference's psi_d(0) (whole turns, once)."""

@@ -43,6 +43,7 @@ class FlightReference:
 
     def __init__(self, ref: object, kind: str, t0: float = 0.0) -> None:
         self.segments = [Segment(t0, ref, kind)]
+        self._memo: dict[float, FlatOutput] = {}  # the last few sigma(t): a step asks for one t 2-4 times
 
     @property
     def current(self) -> Segment:
@@ -55,13 +56,21 @@ class FlightReference:
         return self.segments[0]
 
     def sigma(self, t: float) -> FlatOutput:
-        return self.segment_at(t).ref.sigma(t)  # type: ignore[attr-defined]
+        """sigma_d(t) (the same object for the same t until the next switch: do not modify it)."""
+        memo = self._memo
+        s = memo.get(t)
+        if s is None:
+            if len(memo) >= 4:
+                memo.clear()
+            s = memo[t] = self.segment_at(t).ref.sigma(t)  # type: ignore[attr-defined]
+        return s
 
     def switch(self, t0: float, ref: object, kind: str) -> None:
         """From ``t0`` on, fly ``ref`` (replaces any segment that would start at or after ``t0``)."""
         while len(self.segments) > 1 and self.segments[-1].t0 >= t0 - 1e-9:
             self.segments.pop()
         self.segments.append(Segment(t0, ref, kind))
+        self._memo.clear()
 
 
 def loiter_from(start: FlatOutput, t0: float, airframe: Airframe,

@@ -10,10 +10,18 @@ break.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import math
 import os
+import pickle
+import signal
+import struct
+import sys
+import threading
 import time
+import traceback
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -393,26 +401,54 @@ class _PathTrail:
     segment: int = 0
 
 
+# ---- preformatted JSON: the per-step messages ----------------------------------------------------
+# A control step writes 7-8 messages of fixed fields: %-templates with json.dumps's spacing and %r
+# (the float repr json.dumps writes) give the same text as json.dumps of the dict at a third of its
+# cost. A value that is not finite takes the slow form (null, as _dumps writes it).
+
+
+def _template(fields: tuple[str, ...]) -> str:
+    return "{" + ", ".join(f"{json.dumps(n)}: %r" for n in fields) + "}"
+
+
+_XYZ = '{"x": %r, "y": %r, "z": %r}'
+_XYZW = '{"x": %r, "y": %r, "z": %r, "w": %r}'
+_STAMP = '"timestamp": {"sec": %d, "nsec": %d}'
+_STATE_T = _template(("t",) + STATE_FIELDS)
+_INPUT_T = _template(("t",) + INPUT_FIELDS)
+_REFERENCE_T = _template(("t",) + STATE_FIELDS + tuple(f"{n}_ff" for n in INPUT_FIELDS))
+_ERROR_T = _template(("t",) + tuple(f"e_{n}" for n in STATE_FIELDS) + ("position", "attitude"))
+_POSE_T = ("{" + _STAMP + f', "frame_id": {json.dumps(WORLD_FRAME)}, "pose": {{"position": ' + _XYZ
+           + ', "orientation": ' + _XYZW + "}}")
+_TF_T = ("{" + _STAMP + f', "parent_frame_id": {json.dumps(WORLD_FRAME)}, "child_frame_id": '
+         f'{json.dumps(BODY_FRAME)}, "translation": ' + _XYZ + ', "rotation": ' + _XYZW + "}")
+_NAN4 = (math.nan,) * 4
+REFERENCE_COLOR = (0.1, 0.8, 0.2, 1.0)  # green
+FLOWN_COLOR = (1.0, 0.3, 0.1, 1.0)  # orange
+
+
+def _num(v: Any) -> Any:
+    if isinstance(v, int):
+        return v
+    return repr(v) if math.isfinite(v) else "null"
+
+
+def _fmt(template: str, values: tuple) -> bytes:
+    """``template % values`` as strict JSON: a non-finite value is written as null."""
+    if math.isfinite(sum(values)):  # NaN and inf propagate through the sum (an overflow only costs speed)
+        return (template % values).encode()
+    return (template.replace("%r", "%s") % tuple(_num(v) for v in values)).encode()
+
+
 # ---- the writer ----------------------------------------------------------------------------------
 
 
-class FlightLog:
-    """Write one flight to ``path`` (MCAP, JSON messages). Use as a context manager or ``close()``.
+class _McapLog:
+    """The MCAP file and its encoding: what ``FlightLog`` does, in this process (``background=False``,
+    and until its writer process starts) or in its writer process."""
 
-    Log times are ``epoch_ns`` + t (simulated seconds, also in every message as ``t``); by default
-    the epoch is the wall-clock second the log was opened.
-    """
-
-    def __init__(
-        self,
-        path: str | Path,
-        *,
-        metadata: dict[str, str] | None = None,
-        flush_every: float = 0.5,
-        trail_dt: float = 0.04,
-        epoch_ns: int | None = None,
-        compression: str = "zstd",
-    ) -> None:
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None, flush_every: float,
+                 trail_dt: float, epoch_ns: int | None, compression: str) -> None:
         if not (flush_every > 0 and math.isfinite(flush_every)):
             raise ValueError(f"flush_every must be a positive number of seconds, got {flush_every}")
         self.path = Path(path)
@@ -427,12 +463,13 @@ class FlightLog:
         self.epoch_ns = int(epoch_ns if epoch_ns is not None else time.time_ns() // 10**9 * 10**9)
         self.flush_every = float(flush_every)
         self.trail_dt = float(trail_dt)
-        self._last_flush = -math.inf
+        self.last_flush = -math.inf
         self.flushed_until: float | None = None  # simulated time of the last message on disk
-        self._closed = False
+        self.closed = False
         self._trail = _PathTrail()
         self.messages = 0
         self._ch: dict[str, int] = {}
+        self._controller_templates: dict[tuple[str, ...], str] = {}
         for topic, schema in (
             (TOPIC_STATE, STATE_SCHEMA),
             (TOPIC_REFERENCE, REFERENCE_SCHEMA),
@@ -460,51 +497,31 @@ class FlightLog:
         ns = self.epoch_ns + int(round(t * 1e9))
         return ns, {"sec": ns // 10**9, "nsec": ns % 10**9}
 
-    def _put(self, topic: str, t: float, msg: dict[str, Any]) -> None:
-        if self._closed:
-            raise ValueError(f"log {self.path} is closed")
-        ns, _ = self._stamp(t)
-        self._w.add_message(self._ch[topic], log_time=ns, publish_time=ns, data=_dumps(msg))
+    def _add(self, topic: str, ns: int, data: bytes) -> None:
+        self._w.add_message(self._ch[topic], log_time=ns, publish_time=ns, data=data)
         self.messages += 1
 
-    def _maybe_flush(self, t: float) -> None:
-        if t - self._last_flush >= self.flush_every - 1e-9:
-            self._w.flush()  # closes the chunk and writes it (with its message indexes) to the file
-            self._last_flush = t
-            self.flushed_until = t
+    def _put(self, topic: str, t: float, msg: dict[str, Any]) -> None:
+        ns, _ = self._stamp(t)
+        self._add(topic, ns, _dumps(msg))
 
-    # -- public --
-    def event(self, t: float, message: str, level: int = 2, name: str = "tailsitter") -> None:
-        """A foxglove.Log message on /events (level: 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL)."""
-        _, stamp = self._stamp(t)
-        self._put(
-            TOPIC_EVENTS,
-            t,
-            {
-                "timestamp": stamp,
-                "level": int(level),
-                "message": str(message),
-                "name": name,
-                "file": "",
-                "line": 0,
-            },
-        )
-        self._w.flush()  # events are rare and matter after a crash: flush them at once
-        self._last_flush = t
+    def _flush(self, t: float) -> None:
+        self._w.flush()  # closes the chunk and writes it (with its message indexes) to the file
+        self.last_flush = t
         self.flushed_until = t
 
-    def reference_path(self, t: float, points: np.ndarray, entity_id: str = "reference") -> None:
-        """The reference path as a foxglove.SceneUpdate LINE_STRIP (green) on /paths."""
-        self._line(t, entity_id, np.asarray(points, dtype=float), (0.1, 0.8, 0.2, 1.0), 0.4)
+    def flush_due(self, t: float) -> bool:
+        return t - self.last_flush >= self.flush_every - 1e-9
 
-    def _line(
-        self,
-        t: float,
-        entity_id: str,
-        points: np.ndarray,
-        rgba: tuple[float, float, float, float],
-        thickness: float,
-    ) -> None:
+    # -- records --
+    def event(self, t: float, message: str, level: int, name: str) -> None:
+        _, stamp = self._stamp(t)
+        self._put(TOPIC_EVENTS, t, {"timestamp": stamp, "level": int(level), "message": str(message),
+                                    "name": name, "file": "", "line": 0})
+        self._flush(t)  # events are rare and matter after a crash: flush them at once
+
+    def line(self, t: float, entity_id: str, points: np.ndarray, rgba: tuple[float, float, float, float],
+             thickness: float) -> None:
         _, stamp = self._stamp(t)
         r, g, b, a = rgba
         ent = {
@@ -532,6 +549,268 @@ class FlightLog:
         }
         self._put(TOPIC_PATHS, t, {"deletions": [], "entities": [ent]})
 
+    def step(self, t: float, xi: list[float], u: list[float], xi_d: list[float] | None,
+             u_ff: list[float] | None, internals: dict[str, float] | None) -> None:
+        """One control step from plain floats (``FlightLog.step`` checks and converts them)."""
+        ns = self.epoch_ns + int(round(t * 1e9))
+        sec, nsec = divmod(ns, 10**9)
+        add = self._add
+        add(TOPIC_STATE, ns, _fmt(_STATE_T, (t, *xi)))
+        add(TOPIC_INPUT, ns, _fmt(_INPUT_T, (t, *u)))
+        pose = (sec, nsec, xi[0], xi[1], xi[2], *attitude_quaternion(xi[3], xi[4], xi[5]))
+        add(TOPIC_POSE, ns, _fmt(_POSE_T, pose))
+        add(TOPIC_TF, ns, _fmt(_TF_T, pose))
+        if xi_d is not None:
+            add(TOPIC_REFERENCE, ns, _fmt(_REFERENCE_T, (t, *xi_d, *(u_ff if u_ff is not None else _NAN4))))
+            e = [a - b for a, b in zip(xi, xi_d)]
+            e[3:6] = [wrap_angle(v) for v in e[3:6]]
+            position = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+            attitude = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
+            add(TOPIC_ERROR, ns, _fmt(_ERROR_T, (t, *e, position, attitude)))
+            ref_pose = (sec, nsec, xi_d[0], xi_d[1], xi_d[2], *attitude_quaternion(xi_d[3], xi_d[4], xi_d[5]))
+            add(TOPIC_REF_POSE, ns, _fmt(_POSE_T, ref_pose))
+        if internals:
+            keys = tuple(internals)
+            tmpl = self._controller_templates.get(keys)
+            if tmpl is None:
+                tmpl = self._controller_templates[keys] = _template(("t",) + keys)
+            add(TOPIC_CONTROLLER, ns, _fmt(tmpl, (t, *internals.values())))
+        # The flown path: one LINE_STRIP entity per flush interval (each starts where the last ended).
+        tr = self._trail
+        if t - tr.last_sample >= self.trail_dt - 1e-9:
+            tr.points.append((xi[0], xi[1], xi[2]))
+            tr.last_sample = t
+        if self.flush_due(t):
+            if len(tr.points) >= 2:
+                self.line(t, f"flown/{tr.segment:05d}", np.array(tr.points), FLOWN_COLOR, 0.3)
+                tr.segment += 1
+                tr.points = tr.points[-1:]
+            self._flush(t)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        tr = self._trail
+        if len(tr.points) >= 2:
+            self.line(tr.last_sample, f"flown/{tr.segment:05d}", np.array(tr.points), FLOWN_COLOR, 0.3)
+        self._w.finish()
+        self._stream.close()
+        self.closed = True
+
+    def apply(self, record: tuple) -> None:
+        """One record of ``FlightLog``'s stream: ("s", step args), ("e", event args), ("l", line args)."""
+        kind = record[0]
+        if kind == "s":
+            self.step(*record[1:])
+        elif kind == "e":
+            self.event(*record[1:])
+        elif kind == "l":
+            self.line(*record[1:])
+        else:
+            raise ValueError(f"log {self.path}: unknown record {kind!r}")
+
+
+class _WriterProcess:
+    """The log's writer process: forked from the flying process with the ``_McapLog`` as it stands,
+    fed batches of records (pickled lists of plain floats) through a pipe, one batch per chunk.
+
+    The flying process never waits for it: its end of the pipe is non-blocking and what does not fit
+    waits in memory for the next write. The writer reports each flush (the simulated time, 8 bytes)
+    on a second pipe. When the flying process dies, the writer sees the end of the pipe, writes what
+    it received and closes the file with its summary."""
+
+    def __init__(self, log: _McapLog) -> None:
+        data_r, data_w = os.pipe()
+        ack_r, ack_w = os.pipe()
+        with contextlib.suppress(AttributeError, OSError):  # Linux: room for ~10 s of flight at 250 Hz
+            fcntl.fcntl(data_w, fcntl.F_SETPIPE_SZ, 1 << 20)
+        pid = os.fork()
+        if pid == 0:  # the writer
+            code = 1
+            try:
+                os.close(data_w)
+                os.close(ack_r)
+                _writer_main(log, data_r, ack_w)
+                code = 0
+            except BaseException:  # noqa: BLE001 - say why on stderr, exit 1
+                traceback.print_exc()
+            finally:
+                os._exit(code)
+        os.close(data_r)
+        os.close(ack_w)
+        log._stream.close()  # this process writes nothing more to the file
+        os.set_blocking(data_w, False)
+        os.set_blocking(ack_r, False)
+        self.pid, self.path = pid, log.path
+        self._data, self._ack = data_w, ack_r
+        self._pending = bytearray()
+        self.flushed_until = log.flushed_until
+        self.failed = False
+
+    def send(self, records: list) -> None:
+        blob = pickle.dumps(records, protocol=pickle.HIGHEST_PROTOCOL)
+        self._pending += struct.pack("<I", len(blob))
+        self._pending += blob
+        self.drain()
+
+    def drain(self) -> None:
+        while self._pending and not self.failed:
+            try:
+                n = os.write(self._data, self._pending)
+            except BlockingIOError:
+                return
+            except OSError as exc:  # the writer died: keep flying, say so once
+                self.failed = True
+                print(f"tailsitter: log {self.path}: the writer process is gone ({exc}); "
+                      "the file keeps what it wrote", file=sys.stderr, flush=True)
+                return
+            del self._pending[:n]
+
+    def poll(self) -> float | None:
+        """The simulated time of the last flush the writer reported."""
+        while True:
+            try:
+                got = os.read(self._ack, 8 * 64)
+            except BlockingIOError:
+                break
+            if not got:
+                break
+            whole = len(got) // 8 * 8
+            if whole:
+                self.flushed_until = struct.unpack_from("<d", got, whole - 8)[0]
+        return self.flushed_until
+
+    def finish(self) -> int:
+        """Send the rest and the close, wait for the writer; its exit status."""
+        os.set_blocking(self._data, True)
+        self.send([("c",)])
+        os.close(self._data)
+        _, status = os.waitpid(self.pid, 0)
+        self.poll()
+        os.close(self._ack)
+        return os.waitstatus_to_exitcode(status)
+
+
+def _read_exact(fd: int, n: int) -> bytes | None:
+    buf = bytearray()
+    while len(buf) < n:
+        got = os.read(fd, n - len(buf))
+        if not got:
+            return None
+        buf += got
+    return bytes(buf)
+
+
+def _writer_main(log: _McapLog, data: int, ack: int) -> None:
+    """The writer process: records in, the MCAP file out, until the close (or the pipe's end)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C stops the flight; the writer ends on the pipe
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    keep = sorted({data, ack, log._stream._fd, 2})
+    devnull = os.open(os.devnull, os.O_RDWR)
+    os.dup2(devnull, 0)
+    os.dup2(devnull, 1)
+    lo = 3
+    for fd in keep:  # no socket or pipe of the flying process stays open here
+        if fd >= lo:
+            os.closerange(lo, fd)
+            lo = fd + 1
+    os.closerange(lo, 1 << 16)
+    os.set_blocking(ack, False)
+    while True:
+        head = _read_exact(data, 4)
+        blob = None if head is None else _read_exact(data, struct.unpack("<I", head)[0])
+        if blob is None:  # the flying process died: close the file with what it sent
+            print(f"tailsitter: log {log.path}: the flying process is gone; closing the log at "
+                  f"t = {log.flushed_until}", file=sys.stderr, flush=True)
+            log.close()
+            return
+        before = log.flushed_until
+        for record in pickle.loads(blob):
+            if record[0] == "c":
+                log.close()
+                return
+            log.apply(record)
+        if log.flushed_until != before:
+            with contextlib.suppress(BlockingIOError):
+                os.write(ack, struct.pack("<d", log.flushed_until))
+
+
+class FlightLog:
+    """Write one flight to ``path`` (MCAP, JSON messages). Use as a context manager or ``close()``.
+
+    Log times are ``epoch_ns`` + t (simulated seconds, also in every message as ``t``); by default
+    the epoch is the wall-clock second the log was opened.
+
+    ``background`` (default): the encoding and the file are a writer process's, forked at the first
+    record while this process has no other thread (``_WriterProcess``); a step here only checks its
+    arguments and keeps their floats, and every ``flush_every`` s of simulated time (and at an event)
+    the batch goes to the writer, which writes it as one chunk. ``flushed_until`` is the last flush
+    the writer reported. ``background=False`` (or no ``os.fork``): all of it in this process.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        metadata: dict[str, str] | None = None,
+        flush_every: float = 0.5,
+        trail_dt: float = 0.04,
+        epoch_ns: int | None = None,
+        compression: str = "zstd",
+        background: bool = True,
+    ) -> None:
+        self._log: _McapLog | None = _McapLog(path, metadata, flush_every, trail_dt, epoch_ns, compression)
+        self.path = self._log.path
+        self.epoch_ns = self._log.epoch_ns
+        self.flush_every = self._log.flush_every
+        self.background = bool(background) and hasattr(os, "fork")
+        self._writer: _WriterProcess | None = None
+        self._batch: list[tuple] = []
+        self._last_flush = -math.inf
+        self._closed = False
+
+    @property
+    def flushed_until(self) -> float | None:
+        """The simulated time of the last message known to be in the file."""
+        if self._writer is not None:
+            return self._writer.poll()
+        return self._log.flushed_until if self._log is not None else None
+
+    @property
+    def writer_pid(self) -> int | None:
+        return self._writer.pid if self._writer is not None else None
+
+    def _record(self, record: tuple, flush: bool) -> None:
+        if self._closed:
+            raise ValueError(f"log {self.path} is closed")
+        if self._writer is None and self.background and threading.active_count() == 1:
+            assert self._log is not None
+            self._last_flush = self._log.last_flush
+            self._writer = _WriterProcess(self._log)
+            self._log = None
+        if self._writer is None:
+            assert self._log is not None
+            self._log.apply(record)
+            return
+        self._batch.append(record)
+        if flush:
+            self._writer.send(self._batch)
+            self._batch = []
+        elif self._writer._pending:
+            self._writer.drain()
+
+    # -- public --
+    def event(self, t: float, message: str, level: int = 2, name: str = "tailsitter") -> None:
+        """A foxglove.Log message on /events (level: 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL);
+        flushed at once."""
+        self._record(("e", float(t), str(message), int(level), str(name)), True)
+        self._last_flush = float(t)
+
+    def reference_path(self, t: float, points: np.ndarray, entity_id: str = "reference") -> None:
+        """The reference path as a foxglove.SceneUpdate LINE_STRIP (green) on /paths."""
+        pts = np.asarray(points, dtype=float)
+        self._record(("l", float(t), str(entity_id), pts, REFERENCE_COLOR, 0.4), False)
+
     def step(
         self,
         t: float,
@@ -542,99 +821,38 @@ class FlightLog:
         internals: dict[str, float] | None = None,
     ) -> None:
         """One control step: state, input, and (when given) reference, error and internals."""
-        xi = np.asarray(xi, dtype=float)
-        if xi.shape != (12,) or np.shape(u) != (4,) or (xi_d is not None and np.shape(xi_d) != (12,)):
+        xa, ua = np.asarray(xi, dtype=float), np.asarray(u, dtype=float)
+        xd = None if xi_d is None else np.asarray(xi_d, dtype=float)
+        if xa.shape != (12,) or ua.shape != (4,) or (xd is not None and xd.shape != (12,)):
             raise ValueError(f"log {self.path}: step at t = {t}: xi and xi_d must have 12 entries and u 4, "
-                             f"got {np.shape(xi)}, {np.shape(xi_d) if xi_d is not None else None}, "
-                             f"{np.shape(u)}")
+                             f"got {xa.shape}, {xd.shape if xd is not None else None}, {ua.shape}")
+        t = float(t)
         if not math.isfinite(t) or self.epoch_ns + t * 1e9 < 0:
             raise ValueError(f"log {self.path}: time t = {t} is not a finite time after the epoch")
-        self._put(TOPIC_STATE, t, {"t": t, **dict(zip(STATE_FIELDS, xi.tolist()))})
-        self._put(TOPIC_INPUT, t, {"t": t, **dict(zip(INPUT_FIELDS, np.asarray(u, dtype=float).tolist()))})
-        _, stamp = self._stamp(t)
-        qx, qy, qz, qw = attitude_quaternion(*xi[3:6].tolist())
-        pos = {"x": xi[0], "y": xi[1], "z": xi[2]}
-        rot = {"x": qx, "y": qy, "z": qz, "w": qw}
-        self._put(
-            TOPIC_POSE,
-            t,
-            {
-                "timestamp": stamp,
-                "frame_id": WORLD_FRAME,
-                "pose": {"position": {k: float(v) for k, v in pos.items()}, "orientation": rot},
-            },
-        )
-        self._put(
-            TOPIC_TF,
-            t,
-            {
-                "timestamp": stamp,
-                "parent_frame_id": WORLD_FRAME,
-                "child_frame_id": BODY_FRAME,
-                "translation": {k: float(v) for k, v in pos.items()},
-                "rotation": rot,
-            },
-        )
-        if xi_d is not None:
-            xi_d = np.asarray(xi_d, dtype=float)
-            ff = np.full(4, math.nan) if u_ff is None else np.asarray(u_ff, dtype=float)
-            self._put(
-                TOPIC_REFERENCE,
-                t,
-                {
-                    "t": t,
-                    **dict(zip(STATE_FIELDS, xi_d.tolist())),
-                    **{f"{n}_ff": float(v) for n, v in zip(INPUT_FIELDS, ff)},
-                },
-            )
-            e = xi - xi_d
-            e[3:6] = wrap_angle(e[3:6])
-            err = {
-                "t": t,
-                **{f"e_{n}": float(v) for n, v in zip(STATE_FIELDS, e)},
-                "position": float(np.linalg.norm(e[0:3])),
-                "attitude": float(np.linalg.norm(e[3:6])),
-            }
-            self._put(TOPIC_ERROR, t, err)
-            qx, qy, qz, qw = attitude_quaternion(*xi_d[3:6].tolist())
-            self._put(
-                TOPIC_REF_POSE,
-                t,
-                {
-                    "timestamp": stamp,
-                    "frame_id": WORLD_FRAME,
-                    "pose": {
-                        "position": {"x": float(xi_d[0]), "y": float(xi_d[1]), "z": float(xi_d[2])},
-                        "orientation": {"x": qx, "y": qy, "z": qz, "w": qw},
-                    },
-                },
-            )
-        if internals:
-            self._put(TOPIC_CONTROLLER, t, {"t": t, **{str(k): float(v) for k, v in internals.items()}})
-        # The flown path: one LINE_STRIP entity per flush interval (each starts where the last ended).
-        tr = self._trail
-        if t - tr.last_sample >= self.trail_dt - 1e-9:
-            tr.points.append((float(xi[0]), float(xi[1]), float(xi[2])))
-            tr.last_sample = t
-        if t - self._last_flush >= self.flush_every - 1e-9:
-            if len(tr.points) >= 2:
-                self._line(t, f"flown/{tr.segment:05d}", np.array(tr.points), (1.0, 0.3, 0.1, 1.0), 0.3)
-                tr.segment += 1
-                tr.points = tr.points[-1:]
-            self._maybe_flush(t)
+        ff = None if u_ff is None else np.asarray(u_ff, dtype=float).tolist()
+        ints = {str(k): float(v) for k, v in internals.items()} if internals else None
+        flush = t - self._last_flush >= self.flush_every - 1e-9
+        if flush:
+            self._last_flush = t
+        self._record(("s", t, xa.tolist(), ua.tolist(), None if xd is None else xd.tolist(), ff, ints), flush)
 
     def close(self) -> None:
-        """Write the last chunk and the summary (indexes, statistics) and close the file."""
+        """Write the last chunk and the summary (indexes, statistics) and close the file (waits for the
+        writer process)."""
         if self._closed:
             return
-        tr = self._trail
-        if len(tr.points) >= 2:
-            self._line(
-                tr.last_sample, f"flown/{tr.segment:05d}", np.array(tr.points), (1.0, 0.3, 0.1, 1.0), 0.3
-            )
-        self._w.finish()
-        self._stream.close()
         self._closed = True
+        if self._writer is None:
+            assert self._log is not None
+            self._log.close()
+            return
+        if self._batch:
+            self._writer.send(self._batch)
+            self._batch = []
+        code = self._writer.finish()
+        if code != 0 or self._writer.failed:
+            raise OSError(f"log {self.path}: the writer process failed (exit code {code}); the file keeps "
+                          "what it wrote up to its last flush")
 
     def __enter__(self) -> FlightLog:
         return self

@@ -298,6 +298,10 @@ class GroundStation:
             result = self.arm()
             if result == mavlink.MAV_RESULT_ACCEPTED:
                 return
+            if result in RETRY_RESULTS and time.monotonic() > until - 0.3 and self.alive is not None:
+                # out of time while still DENIED: the caller's deadline says so (a timeout, not a refusal)
+                self.recv(None, max(0.0, until - time.monotonic()) + 0.05, cond=lambda m: False)
+                self.alive()
             if result not in RETRY_RESULTS or time.monotonic() > until - 0.3:
                 raise GcsError(f"arming refused: {enum_name('MAV_RESULT', result)}{self.last_text()}")
             self.recv(None, 0.2, cond=lambda m: False)  # wait, reading what arrives

@@ -27,13 +27,18 @@ import threading
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavlink_bridge.heartbeat import (
+    CUSTOM_MODE,
+    MAV_TYPE_TAILSITTER_DUOROTOR,
+    MODE_FLAG_CUSTOM,
+    MODE_FLAG_HIL,
+    MODE_HOLD,
+)
 from mavlink_bridge.link import Link, LinkError, parse_url
 
-SYSID = 1  # mavlink_bridge.node.SYSID / COMPID: the autopilot's ids
+SYSID = 1  # mavlink_bridge.node.SYSID / COMPID (not imported: the node is what takes seconds to load)
 COMPID = 1
-MAV_TYPE = 19  # the node's MAV_TYPE (mavlink_bridge.heartbeat.MAV_TYPE_TAILSITTER_DUOROTOR)
-BASE_MODE = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_HIL_ENABLED
-CUSTOM_MODE_HOLD = 12  # mavlink_bridge.heartbeat.CUSTOM_MODE["HOLD"] (ArduPlane LOITER)
+BASE_MODE = MODE_FLAG_CUSTOM | MODE_FLAG_HIL  # the node's heartbeat, disarmed in Hold
 PERIOD = 0.5  # s between BOOT heartbeats
 BOOT_TEXT = "booting: loading the compiled control laws"
 
@@ -88,8 +93,8 @@ class BootAnnouncer:
         return self
 
     def _send(self, link: Link, first: bool) -> None:
-        link.send(link.mav.heartbeat_encode(MAV_TYPE, mavlink.MAV_AUTOPILOT_GENERIC, BASE_MODE,
-                                            CUSTOM_MODE_HOLD, mavlink.MAV_STATE_BOOT))
+        link.send(link.mav.heartbeat_encode(MAV_TYPE_TAILSITTER_DUOROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
+                                            BASE_MODE, CUSTOM_MODE[MODE_HOLD], mavlink.MAV_STATE_BOOT))
         if first:
             link.send(link.mav.statustext_encode(mavlink.MAV_SEVERITY_INFO, self.text.encode()[:50]))
 

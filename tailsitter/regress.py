@@ -381,7 +381,7 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
     except (ChildDied, GcsError) as exc:
         raise FlightError(str(exc)) from None
     finally:
-        sup.stop(STOP_ORDER, timeout=10.0)
+        sup.stop(STOP_ORDER)
         gcs.close()
     res.facts["items_reached"] = list(gcs.reached)  # MISSION_ITEM_REACHED seqs in arrival order
     res.facts["statustext"] = gcs.statustexts

@@ -11,7 +11,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from tailsitter.supervisor import Supervisor, free_udp_ports, tailsitter
+from tailsitter.supervisor import STOP_TIMEOUT, Supervisor, free_udp_ports, tailsitter
 
 __all__ = ["Rig", "free_udp_ports", "plant_argv", "tailsitter"]
 
@@ -86,7 +86,7 @@ class Rig:
             "plant", ["sitl", "--url", url or f"udpout:127.0.0.1:{self.hil_port}",
                       "--log", str(self.plant_log), *self.plant_args])
 
-    def stop(self, timeout: float = 10.0) -> None:
+    def stop(self, timeout: float = STOP_TIMEOUT) -> None:
         self.children.stop(["plant", "controller"], timeout)
 
     def log(self) -> dict:

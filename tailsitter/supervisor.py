@@ -6,8 +6,9 @@
   it is started with PR_SET_PDEATHSIG = SIGTERM, so it dies with its parent even when the parent is
   killed outright (no orphan keeps a UDP port).
 * Stopping is SIGTERM (the plant writes its log, the controller its statistics, both exit 0), then
-  SIGKILL for a child still running after the timeout; children are stopped one after the other in
-  the order given (the plant first, so it writes its log while the link is still up).
+  SIGKILL for a child still running after the timeout (``STOP_TIMEOUT``, 30 s); children are
+  stopped one after the other in the order given (the plant first, so it writes its log while the
+  link is still up).
 * A child that exits on its own is reported with its exit code and the last lines of its stderr.
 * Free UDP ports on 127.0.0.1 never include the defaults 14550 (QGroundControl), 14540 (MAVSDK) and
   4560 (the HIL link), so runs on free ports work beside a ground station or a default launch.
@@ -30,6 +31,9 @@ from pathlib import Path
 
 RESERVED_PORTS = frozenset({14550, 14540, 4560})
 PR_SET_PDEATHSIG = 1
+# s a child may take to exit after SIGTERM before it is killed: the controller writes its statistics
+# and closes its MCAP log, the plant writes its .npz; on a busy machine that took over 5 s.
+STOP_TIMEOUT = 30.0
 CLEAN_EXITS = (0, -signal.SIGTERM, -signal.SIGINT)  # exited by itself with 0, or stopped by a signal we sent
 
 
@@ -86,7 +90,7 @@ def spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
                                 stderr=err, env=child_env(), preexec_fn=_pdeathsig)
 
 
-def stop(procs: Iterable[subprocess.Popen | None], timeout: float = 5.0) -> None:
+def stop(procs: Iterable[subprocess.Popen | None], timeout: float = STOP_TIMEOUT) -> None:
     """Stop each process in order: SIGTERM if it is running, wait up to ``timeout`` s, then SIGKILL."""
     for p in procs:
         if p is None:
@@ -159,7 +163,7 @@ class Supervisor:
                 raise ChildDied(f"the {name} process did not say {text!r} within {limit:g} s")
             time.sleep(poll)
 
-    def stop(self, order: Iterable[str] | None = None, timeout: float = 5.0) -> None:
+    def stop(self, order: Iterable[str] | None = None, timeout: float = STOP_TIMEOUT) -> None:
         names = list(order) if order is not None else list(reversed(self.children))
         names += [n for n in reversed(self.children) if n not in names]
         stop([self.children[n] for n in names if n in self.children], timeout)

@@ -208,3 +208,37 @@ def test_cli_modules_import_no_compiled_code():
             "print([m for m in heavy if m in sys.modules])")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
+
+
+def test_default_controller_is_a_closed_loop_one_table_iii_allows():
+    from controller.catalog import ALLOCATION, CLOSED_LOOP
+    from tailsitter.launch import default_controller
+
+    for path, allowed in ALLOCATION.items():
+        assert default_controller(path) in allowed and default_controller(path) in CLOSED_LOOP
+    assert default_controller("ascending-turn") == "psi-dfl-rim"
+    assert default_controller("acrobatic-turn") == "psi-dfl-rim"
+    assert default_controller("landing") == default_controller("take-off") == "theta-dfl-rim"
+    assert default_controller(None) == default_controller("my-own-mission") == "csfl"
+
+
+def test_a_bare_launch_flies_closed_loop_with_a_sane_mse(tmp_path):
+    r = subprocess.run(tailsitter("launch", "--json", "--log-dir", str(tmp_path), *_ports()),
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["controller_name"] == "psi-dfl-rim" and s["path"] == "ascending-turn"
+    assert s["status"] == "ok" and s["steps"] == 2500 and s["controller"]["controller_errors"] == 0
+    # seed 0's eq (28) initial bias (about 17 m off) caught up: 63 m^2 measured (open loop: ~800)
+    assert s["mse"]["p"] < 200 and s["mse"]["q"] < 0.1
+    assert "is booting (MAV_STATE_BOOT" in r.stderr and "controller ready" in r.stderr
+
+
+def test_a_path_without_controller_picks_an_allowed_one(tmp_path):
+    r = subprocess.run(tailsitter("launch", "--path", "landing", "--duration", "0.5", "--no-noise", "--json",
+                                  "--log-dir", str(tmp_path), *_ports()),
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["controller_name"] == "theta-dfl-rim" and s["status"] == "ok" and s["steps"] == 125
+    assert s["mse"]["p"] < 1e-3  # no noise: on the path from its start

@@ -4,7 +4,10 @@ The answer echoes the state's ``time_usec``; ``mode`` carries MAV_MODE_FLAG_SAFE
 the actuators are live (armed and the mission running: the launcher releases on it) and
 ``flags`` bit 0 (LOCKSTEP) in lockstep. A state repeated by the plant after a timeout is answered
 again from a cache (the controller is not stepped twice); a state older than the last one
-answered is ignored. Both are counted.
+answered is ignored. Both are counted. In lockstep, while a mission uploaded in flight is checked
+(``MissionService.holds_plant``), states are not answered: the plant waits (resending), flight time
+stands still, and the newest state is answered from ``tick`` once the check is done. The answer
+goes out first; the navigator's ``finish_step`` (the flight log, the mission progress) follows it.
 
 Heading: the wire carries psi modulo a turn. The decoder unwraps it along the state stream
 itself: the first state (and the first after a plant restart) on the principal branch, each
@@ -46,6 +49,7 @@ class HilStats:
     controller_errors: int = 0
     plant_restarts: int = 0
     bad_states: int = 0  # states with non-finite fields: answered with the held input
+    held: int = 0  # lockstep: states (and resends) held while an upload in flight was checked
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -62,12 +66,24 @@ class HilService:
         self.attitude: tuple[float, float, float, float] | None = None  # its wire quaternion (w, x, y, z)
         self.last_wall = float("-inf")  # wall time of the last state (link health)
         self._psi = 0.0  # the branch hint: the last good psi (0: the principal branch)
+        self._held: object | None = None  # the newest state not answered while the plant is held
+
+    def tick(self, now: float) -> None:
+        """Answer the state held during a check once the check is done (lockstep)."""
+        if self._held is not None and not self.ap.mission.holds_plant():
+            msg, self._held = self._held, None
+            self.stats.states -= 1  # counted when it arrived
+            self.handle(msg, now)
 
     def handle(self, msg: object, now: float) -> None:
         ap, nav = self.ap, self.ap.navigator
         usec = msg.time_usec  # type: ignore[attr-defined]
         self.stats.states += 1
         self.last_wall = now
+        if ap.mission.holds_plant():  # lockstep, an upload in flight being checked: answered after it
+            self._held = msg
+            self.stats.held += 1
+            return
         if usec == 0 and self.last_usec:  # a new plant process (its clock starts at 0)
             self.stats.plant_restarts += 1
             self.last_usec, self.last_answer, self._psi = None, None, 0.0

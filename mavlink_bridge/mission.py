@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import math
 import re
+import sys
+import threading
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -37,9 +39,12 @@ from missions.items import (
 
 if TYPE_CHECKING:
     from mavlink_bridge.link import Link
+    from mavlink_bridge.navigator import MissionCheck
     from mavlink_bridge.node import Autopilot
 
 MAX_ITEMS = 1000
+CHECK_SWITCH_INTERVAL = 0.0005  # s: the GIL switch interval while a check thread runs (default 0.005)
+CHECK_TRIES = 4  # real time: checks of one upload that may fall behind the flight before it is refused
 DEFAULT_TIMEOUT = 1.5  # s, the mission protocol's default
 DEFAULT_RETRIES = 5
 NAV_COMMANDS = (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_LOITER_TURNS)
@@ -96,6 +101,17 @@ def item_from_msg(msg) -> MissionItem:
 
 
 @dataclass
+class PendingCheck:
+    """A complete upload whose check (``Navigator.prepare_check``) runs on a worker thread."""
+
+    link: Link
+    sysid: int
+    compid: int
+    check: MissionCheck
+    tries: int = 1
+
+
+@dataclass
 class Upload:
     link: Link
     sysid: int
@@ -116,6 +132,8 @@ class MissionService:
         self.timeout = timeout
         self.retries = retries
         self.uploads: dict[int, Upload] = {}  # keyed by id(link): one transfer per partner link
+        self.checks: dict[int, PendingCheck] = {}  # complete uploads being checked, by id(link)
+        self._switch_interval: float | None = None  # the interpreter's, while a check thread runs
         self.stats = {"uploads": 0, "rejected": 0, "cancelled": 0, "downloads": 0}
 
     # -- dispatch -------------------------------------------------------------------------------
@@ -153,18 +171,23 @@ class MissionService:
                 self._ack(link, msg, mavlink.MAV_MISSION_INVALID_SEQUENCE)
         elif kind == "MISSION_CLEAR_ALL":
             self.uploads.pop(id(link), None)
+            self.checks.pop(id(link), None)
             self._commit(())
             self._ack(link, msg, mavlink.MAV_MISSION_ACCEPTED, mtype)
             self.ap.statustext(mavlink.MAV_SEVERITY_INFO, "Mission cleared")
 
     def _ack(self, link: Link, msg, code: int, mtype: int = 0) -> None:
-        link.send(self.ap.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), code, mtype))
+        self._ack_to(link, msg.get_srcSystem(), msg.get_srcComponent(), code, mtype)
+
+    def _ack_to(self, link: Link, sysid: int, compid: int, code: int, mtype: int = 0) -> None:
+        link.send(self.ap.mav.mission_ack_encode(sysid, compid, code, mtype))
 
     def _request(self, up: Upload) -> None:
         up.link.send(self.ap.mav.mission_request_int_encode(up.sysid, up.compid, len(up.items), 0))
 
     # -- upload ---------------------------------------------------------------------------------
     def _start_upload(self, link: Link, msg, now: float) -> None:
+        self.checks.pop(id(link), None)  # a new upload supersedes one still being checked
         if msg.count > MAX_ITEMS:
             self._reject(link, msg, mavlink.MAV_MISSION_NO_SPACE,
                          f"{msg.count} items, at most {MAX_ITEMS}")
@@ -181,7 +204,8 @@ class MissionService:
     def _item(self, link: Link, msg, now: float) -> None:
         up = self.uploads.get(id(link))
         if up is None:
-            self._ack(link, msg, mavlink.MAV_MISSION_DENIED)  # no upload in progress
+            if id(link) not in self.checks:  # (else the last item again: its MISSION_ACK will come)
+                self._ack(link, msg, mavlink.MAV_MISSION_DENIED)  # no upload in progress
             return
         expected = len(up.items)
         if msg.seq != expected:  # duplicate or out of order: ask again for the one we need
@@ -205,20 +229,64 @@ class MissionService:
         items = tuple(up.items)
         try:
             check_sequence(items)
-            self.ap.navigator.check_mission(items)
         except MissionError as exc:
             self._reject(link, msg, _error_code(exc), str(exc))
             return
+        self._submit(PendingCheck(link, up.sysid, up.compid, self.ap.navigator.prepare_check(items)))
+
+    # -- the check, off the loop ------------------------------------------------------------------
+    def _submit(self, pending: PendingCheck) -> None:
+        """Run the check on a worker thread; ``tick`` answers when it is done. While one runs, the
+        interpreter switches threads every CHECK_SWITCH_INTERVAL s (default 5 ms), so the loop waits
+        at most that long for the GIL when a plant state arrives."""
+        if self._switch_interval is None:
+            self._switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(CHECK_SWITCH_INTERVAL)
+        self.checks[id(pending.link)] = pending
+        threading.Thread(target=self.ap.navigator.run_check, args=(pending.check,), name="mission-check",
+                         daemon=True).start()
+
+    def holds_plant(self) -> bool:
+        """Whether a lockstep plant is held (its states not answered) for an in-flight check."""
+        return any(p.check.hold for p in self.checks.values())
+
+    def _checked(self, pending: PendingCheck) -> None:
+        try:
+            accepted = self.ap.navigator.accept_check(pending.check)
+        except MissionError as exc:
+            self._reject_to(pending.link, pending.sysid, pending.compid, _error_code(exc), str(exc))
+            return
+        items = pending.check.items
+        if not accepted:  # the flight moved on while it was checked: again, from where it is now
+            if pending.tries >= CHECK_TRIES:
+                self._reject_to(pending.link, pending.sysid, pending.compid, mavlink.MAV_MISSION_ERROR,
+                                f"the check did not keep up with the flight ({pending.tries} tries)")
+                return
+            check = self.ap.navigator.prepare_check(items, lead_scale=2.0 ** pending.tries)
+            self._submit(PendingCheck(pending.link, pending.sysid, pending.compid, check, pending.tries + 1))
+            return
         self._commit(items)
         self.stats["uploads"] += 1
-        self._ack(link, msg, mavlink.MAV_MISSION_ACCEPTED)
+        self._ack_to(pending.link, pending.sysid, pending.compid, mavlink.MAV_MISSION_ACCEPTED)
         self.ap.statustext(mavlink.MAV_SEVERITY_INFO, f"Mission uploaded: {len(items)} items")
 
+    def _tick_checks(self) -> None:
+        for key, pending in list(self.checks.items()):
+            if pending.check.done and self.checks.get(key) is pending:
+                del self.checks[key]
+                self._checked(pending)
+        if not self.checks and self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
+
     def _reject(self, link: Link, msg, code: int, text: str) -> None:
+        self._reject_to(link, msg.get_srcSystem(), msg.get_srcComponent(), code, text)
+
+    def _reject_to(self, link: Link, sysid: int, compid: int, code: int, text: str) -> None:
         self.stats["rejected"] += 1  # the reason first, so a GCS shows it beside the refusal
         self.ap.statustext(mavlink.MAV_SEVERITY_ERROR, f"Mission rejected: {text}"[:200])
         self.ap.statustext(mavlink.MAV_SEVERITY_INFO, f"Previous mission kept ({len(self.items)} items)")
-        self._ack(link, msg, code)
+        self._ack_to(link, sysid, compid, code)
 
     def _commit(self, items: tuple[MissionItem, ...]) -> None:
         self.items = items
@@ -226,6 +294,7 @@ class MissionService:
         self.ap.navigator.mission_changed()
 
     def tick(self, now: float) -> None:
+        self._tick_checks()
         for key, up in list(self.uploads.items()):
             if now < up.deadline:
                 continue

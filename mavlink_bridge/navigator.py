@@ -30,6 +30,7 @@ messages. It is driven by ``control`` (one call per plant state) and by the serv
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -54,6 +55,7 @@ from vehicle.conventions import period_usec
 from vehicle.geodesy import Home, geodetic_to_ned
 
 RETRY_DT = 0.5  # s of flight between tries to join a mission from the loiter
+BUILD_S0, BUILD_PER_ITEM = 0.3, 0.01  # s of wall time a mission check is first expected to take
 LAUNCH_RADIUS = 10.0  # m: a takeoff this near the planned start loiters from the plan's start
 
 
@@ -92,6 +94,26 @@ class MissionStore(Protocol):
 
 
 @dataclass
+class MissionCheck:
+    """An uploaded mission's check (``Navigator.prepare_check``): built and checked off the loop."""
+
+    items: tuple[MissionItem, ...]
+    controller: str
+    path: str | None
+    home_item: bool
+    in_flight: bool = False  # replaces the mission flown, from sigma_d(t0) of the flight
+    hold: bool = False  # lockstep: the plant is held (not answered) until the check is done
+    t0: float = 0.0
+    start: FlatOutput | None = None
+    generation: tuple = ()  # (flight, its switch count) the start state was taken from
+    ref: object | None = None
+    error: Exception | None = None
+    wall: float = 0.0  # s the build and check took
+    path_points: tuple | None = None  # (t0, t1, positions) of its /paths line in the flight log
+    done: bool = False  # set last, by run_check
+
+
+@dataclass
 class Flight:
     reference: FlightReference
     controller: object
@@ -105,6 +127,7 @@ class Flight:
     started: bool = True  # a mission (or the path) was started in this flight
     switches: list[dict] = field(default_factory=list)
     paths_logged: int = 0
+    release_wall: float = field(default_factory=time.monotonic)  # time.monotonic() at the release
 
     @property
     def phase(self) -> str:
@@ -113,6 +136,12 @@ class Flight:
 
 def _reach_times(wt: dict) -> list[tuple[int, float]]:
     return sorted(((s, float(t)) for s, t in wt.items()), key=lambda st: (st[1], st[0]))
+
+
+def _path_points(ref: object, t0: float, t1: float) -> np.ndarray:
+    """The reference's positions every 0.1 s from t0 to t1 (for the log's /paths)."""
+    ts = np.append(np.arange(t0, t1, 0.1), t1)
+    return np.array([ref.sigma(float(t)).p[0] for t in ts])  # type: ignore[attr-defined]
 
 
 def _loiter_turn(ref: object) -> float:
@@ -143,6 +172,10 @@ class Navigator:
         self._deferred: dict | None = None  # a start/resume waiting on the loiter for a feasible join
         self._retrying = False
         self._unfinished: tuple | None = None  # (flight, xi) of a computed step not yet finished
+        self._checked: tuple | None = None  # (items, reference) of the last check off the flight
+        self._build_per_item = BUILD_PER_ITEM  # s of wall time per item, as last measured
+        self._paths: dict[int, tuple] = {}  # id(ref) -> (ref, t0, t1, points) sampled off the loop
+        self.realtime = False  # the plant runs by the wall clock (set by the node)
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -166,7 +199,7 @@ class Navigator:
         return P.path_name(self.params)
 
     def params_changed(self) -> None:
-        self._ref_cache = None
+        pass  # the reference cache is keyed by MIS_PATH and the items (nothing else changes it)
 
     # -- reference and mission checks -------------------------------------------------------------
     def home_item(self, items: tuple[MissionItem, ...] | list[MissionItem]) -> bool:
@@ -207,30 +240,98 @@ class Navigator:
         return ref.sigma(self.flight.t if self.flight else 0.0)  # type: ignore[attr-defined]
 
     def check_mission(self, items: tuple[MissionItem, ...]) -> None:
-        """Raise MissionError when ``items`` cannot be flown (the upload is then rejected).
+        """Raise MissionError when ``items`` cannot be flown (the upload is then rejected); the
+        check of ``prepare_check`` / ``run_check`` / ``accept_check`` in one go, on this thread."""
+        check = self.prepare_check(items)
+        self.run_check(check)
+        if not self.accept_check(check):  # (only a real-time flight moves on meanwhile)
+            raise MissionError(None, "the flight passed the mission's start point during its check")
 
-        In flight, flying a mission in Mission mode, the new mission replaces it at once: it is
-        built here from the current reference state (and kept for ``mission_changed``)."""
-        self._inflight = None
+    def _flying_mission(self) -> bool:
         f = self.flight
-        if f is not None and self.armed and self.in_mission and f.phase == MISSION:
-            t0 = f.t + self.dt
-            ref = mission_from(items, self._first_flown(items, 0), self.home, self.airframe,
-                               f.reference.sigma(t0), t0)
-            self._check_inverse(ref, t0)
-            self._inflight = (items, ref, t0)
-            return
-        if self.path_name() is None:
-            ref = build_reference(items, self.home, self.airframe, home_item=self.home_item(items))
-            self._check_inverse(ref, ref.t0)
+        return f is not None and self.armed and self.in_mission and f.phase == MISSION
 
-    def _check_inverse(self, ref, t0: float) -> None:
-        """MissionError when the selected controller's inverse is singular along the mission."""
-        hit = singular_point(self.controller_name, ref, self.airframe, t0, ref.t_end)
+    def prepare_check(self, items: tuple[MissionItem, ...], lead_scale: float = 1.0) -> MissionCheck:
+        """The check of an uploaded mission, to ``run_check`` off the loop (it builds the reference).
+
+        Flying a mission in Mission mode, the new mission replaces it from t0, built from the
+        current reference's state sigma_d(t0): in lockstep t0 is the next step (the HIL service holds
+        the plant until the check is done, so flight time stands still: ``MissionCheck.hold``); in
+        real time the flight goes on, so t0 is where it is expected to be when the check is done
+        (the build time per item measured so far, times the flight's pace, times ``lead_scale``).
+        Elsewhere the reference is built from the plan's start, as the release will fly it."""
+        self._inflight = None
+        check = MissionCheck(tuple(items), self.controller_name, self.path_name(), self.home_item(items))
+        f = self.flight
+        if self._flying_mission():
+            assert f is not None
+            lead = self._lead(len(items), f) * lead_scale if self.realtime else 0.0
+            check.t0 = f.t + self.dt * max(1, math.ceil(lead / self.dt))
+            check.start = f.reference.sigma(check.t0)
+            check.generation = (id(f), len(f.switches))
+            check.in_flight, check.hold = True, not self.realtime
+        return check
+
+    def _lead(self, n_items: int, f: Flight) -> float:
+        """Flight seconds expected to pass while ``n_items`` items are checked (real time)."""
+        elapsed = time.monotonic() - f.release_wall
+        pace = f.t / elapsed if elapsed > 1.0 and f.t > 0 else 1.0
+        return 1.5 * (BUILD_S0 + self._build_per_item * n_items) * pace + 0.25
+
+    def run_check(self, check: MissionCheck) -> None:
+        """Build and check (any thread: it reads only ``check``, the airframe and home)."""
+        wall = time.monotonic()
+        try:
+            if check.in_flight:
+                items = check.items
+                check.ref = mission_from(items, max(0, int(check.home_item)), self.home, self.airframe,
+                                         check.start, check.t0)  # type: ignore[arg-type]
+                self._check_inverse(check.controller, check.ref, check.t0)
+            elif check.path is None:
+                check.ref = build_reference(check.items, self.home, self.airframe, home_item=check.home_item)
+                self._check_inverse(check.controller, check.ref, check.ref.t0)  # type: ignore[attr-defined]
+            if check.ref is not None and self.log is not None:  # its /paths line, as _log_path draws it
+                t0 = check.t0 if check.in_flight else 0.0
+                t_end = float(getattr(check.ref, "t_end", math.inf))
+                t1 = t0 + min(t_end - t0 if math.isfinite(t_end) else 60.0, 600.0)
+                check.path_points = (t0, t1, _path_points(check.ref, t0, t1))
+        except Exception as exc:  # noqa: BLE001 - reported by accept_check, on the loop
+            check.error = exc
+        check.wall = time.monotonic() - wall
+        check.done = True
+
+    def accept_check(self, check: MissionCheck) -> bool:
+        """On the loop, once ``check.done``: MissionError if the mission cannot be flown; False if the
+        flight moved on meanwhile (a switch, a mode change, or past t0 in real time: prepare again);
+        True: ``mission_changed`` flies (or stores) it."""
+        if check.error is not None:
+            if isinstance(check.error, MissionError):
+                raise check.error
+            raise MissionError(None, f"check failed: {type(check.error).__name__}: {check.error}")
+        if len(check.items) >= 100 and check.ref is not None:  # (a short mission's cost is its fixed part)
+            self._build_per_item = max(0.001, (check.wall - BUILD_S0) / len(check.items))
+        if check.path_points is not None:
+            self._paths = {id(check.ref): (check.ref, *check.path_points)}
+        f = self.flight
+        if check.in_flight:
+            if not self._flying_mission() or (id(f), len(f.switches)) != check.generation:  # type: ignore[arg-type]
+                return False
+            if f.t + self.dt > check.t0 + 1e-9:  # type: ignore[union-attr]
+                return False
+            self._inflight = (check.items, check.ref, check.t0)
+        elif self._flying_mission():
+            return False
+        else:
+            self._checked = (check.items, check.ref)
+        return True
+
+    def _check_inverse(self, controller: str, ref, t0: float) -> None:
+        """MissionError when the controller's inverse is singular along the mission."""
+        hit = singular_point(controller, ref, self.airframe, t0, ref.t_end)
         if hit is not None:
             t, why = hit
             seq = ref.item_at(t) if hasattr(ref, "item_at") else None
-            raise MissionError(seq, f"{self.controller_name} cannot fly it: {why} at "
+            raise MissionError(seq, f"{controller} cannot fly it: {why} at "
                                f"t = {t - t0:.2f} s; choose csfl or the other DFL")
 
     def _first_flown(self, items: tuple[MissionItem, ...] | list[MissionItem], index: int) -> int:
@@ -419,6 +520,9 @@ class Navigator:
     def mission_changed(self) -> None:
         """A mission was stored (or cleared): in flight, fly it now (checked in ``check_mission``)."""
         self._ref_cache = None
+        checked, self._checked = self._checked, None
+        if checked is not None and checked[0] == self.mission.items and self.path_name() is None:
+            self._ref_cache = ((None, self.mission.items), checked[1])  # built off the loop: not again
         f = self.flight
         pending, self._inflight = self._inflight, None
         if f is not None and pending is not None and pending[0] == self.mission.items:
@@ -614,7 +718,7 @@ class Navigator:
             t1 = float(getattr(ref, "t_entry", t0)) + _loiter_turn(ref)
         else:
             t1 = t0 + min(f.duration - t0 if math.isfinite(f.duration) else 60.0, 600.0)
-        ts = np.append(np.arange(t0, t1, 0.1), t1)
-        pts = np.array([ref.sigma(float(t)).p[0] for t in ts])  # type: ignore[attr-defined]
+        ready = self._paths.pop(id(ref), None)  # sampled by the mission check, off the loop
+        pts = ready[3] if ready is not None and ready[1:3] == (t0, t1) else _path_points(ref, t0, t1)
         self.log.reference_path(t0, pts, f"reference/{f.paths_logged}" if f.paths_logged else "reference")
         f.paths_logged += 1

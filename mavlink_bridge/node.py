@@ -89,6 +89,7 @@ class Autopilot:
                                                            cfg.path, cfg.duration))
         self.navigator = Navigator(cfg.airframe, cfg.control_rate, cfg.home, self.mission, self.params,
                                    self, log)
+        self.navigator.realtime = cfg.realtime
         if cfg.tlog is not None and self.gcs_links:
             self.gcs_links[0].open_tlog(cfg.tlog)
 
@@ -166,6 +167,7 @@ class Autopilot:
         self.heartbeat.tick(now)
         self.telemetry.tick(now)
         self.mission.tick(now)
+        self.hil.tick(now)
 
     def run(self) -> None:
         hil_sock = self.hil_link.sock

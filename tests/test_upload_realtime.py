@@ -1,0 +1,117 @@
+"""A 1,000-item mission uploaded in flight, in real time: the plant's input stream has no gap.
+
+Real processes over UDP (``tailsitter.rig``: the plant in real time, the controller with its MCAP
+log), pymavlink as the ground station: takeoff into a loiter, a straight mission A started, then a
+1,000-item mission B (the same line, further on) uploaded while A is flown. B's reference is built
+and checked on the controller's worker thread (``mavlink_bridge.mission``, ``Navigator.prepare_check``)
+while the loop keeps answering the plant, so every control period the plant gets a fresh
+HIL_ACTUATOR_CONTROLS: its log marks a step whose answer had not come by the next tick (``rtt``
+NaN: the input held). The test asks for no two such steps in a row (no gap longer than two control
+periods) from the upload's MISSION_COUNT to a second after its MISSION_ACK, and that B is then flown
+from its item 0. No timing is asserted beyond the plant's own tick.
+"""
+
+import math
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as ml
+
+from mavlink_bridge.gcs import GroundStation
+from missions.items import MissionItem
+from missions.missionfile import path_items
+from missions.paths import get_path
+from missions.plan_io import Mission, write_waypoints
+from missions.reference import enu_to_latlon_e7
+from tailsitter.rig import Rig
+from vehicle.geodesy import Home
+
+HOME = Home()
+RATE = 250.0
+
+
+def _line(gcs: GroundStation, n: int, first_s: float, step_s: float = 1.0) -> tuple[list[MissionItem], tuple]:
+    """A DO_CHANGE_SPEED, then ``n`` waypoints on the straight line ahead of the current reference
+    (POSITION_TARGET_LOCAL_NED), the first ``first_s`` s of flight ahead, one every ``step_s`` s."""
+    sp = gcs.recv("POSITION_TARGET_LOCAL_NED", 3.0)
+    assert sp is not None
+    p = np.array([sp.y, sp.x, -sp.z])  # NED -> ENU
+    v = np.array([sp.vy, sp.vx, 0.0])
+    assert np.linalg.norm(v) > 5.0
+    return _items(p, v, n, first_s, step_s), (p, v)
+
+
+def _items(p: np.ndarray, v: np.ndarray, n: int, first_s: float, step_s: float) -> list[MissionItem]:
+    speed = float(np.linalg.norm(v))
+    items = [MissionItem(seq=0, frame=ml.MAV_FRAME_MISSION, command=ml.MAV_CMD_DO_CHANGE_SPEED, param1=1.0,
+                         param2=speed, param3=-1.0)]
+    for k in range(1, n):
+        lat, lon, z = enu_to_latlon_e7(p + v * (first_s + step_s * (k - 1)), HOME)
+        items.append(MissionItem(seq=k, frame=ml.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                 command=ml.MAV_CMD_NAV_WAYPOINT, param4=math.nan, x=lat, y=lon, z=z))
+    return items
+
+
+def _longest_hold(rtt: np.ndarray) -> int:
+    """The longest run of consecutive steps flown on a held input (rtt NaN: no answer by the tick)."""
+    run = best = 0
+    for missed in np.isnan(rtt):
+        run = run + 1 if missed else 0
+        best = max(best, run)
+    return best
+
+
+def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
+    launch = path_items(get_path("ascending-turn"), HOME, 4)
+    write_waypoints(tmp_path / "launch.waypoints", Mission(HOME, launch))
+    rig = Rig(("--controller", "csfl", "--realtime", "--log", str(tmp_path / "flight.mcap"),
+               "--mission-timeout", "5"),
+              ("--mission", str(tmp_path / "launch.waypoints"), "--no-noise", "--realtime"))
+    gcs = GroundStation(rig.gcs_url)
+    try:
+        gcs.wait_heartbeat(60.0)
+        assert gcs.upload(launch) == 0
+        for _ in range(150):  # arming needs the plant's first states
+            if gcs.arm() == 0:
+                break
+            gcs.drain(0.2)
+        assert gcs.command(ml.MAV_CMD_NAV_TAKEOFF) == ml.MAV_RESULT_ACCEPTED
+        assert gcs.wait_text("into a loiter", 5.0)
+        gcs.drain(0.5)
+        a, (p, v) = _line(gcs, 101, first_s=2.5)  # 100 s of straight flight
+        assert gcs.upload(a) == 0, gcs.statustexts[-3:]
+        assert gcs.start_mission() == ml.MAV_RESULT_ACCEPTED
+        assert gcs.recv("MISSION_CURRENT", 15.0, cond=lambda m: m.mission_state == ml.MISSION_STATE_ACTIVE)
+        gcs.drain(2.0)
+        b = _items(p, v, 1000, first_s=47.5, step_s=1.0)  # from A's item 46 on, along A's line
+        n_texts = len(gcs.statustexts)
+        t_count = time.monotonic()
+        assert gcs.upload(b, timeout=60.0) == 0, gcs.statustexts[-3:]
+        t_ack = time.monotonic()
+        flown = gcs.recv("MISSION_CURRENT", 60.0, cond=lambda m: m.total == 1000)
+        gcs.drain(1.0)
+        texts = gcs.statustexts[n_texts:]
+    finally:
+        t_stop = time.monotonic()
+        gcs.close()
+        rig.stop()
+    log = rig.log()
+    assert flown is not None and any("New mission flown from item 0" in t for t in texts), texts
+    stats = rig.stats()
+    assert stats["mission"]["uploads"] == 3 and stats["mission"]["rejected"] == 0
+    # The upload window in plant steps: one step per tick of 1 / RATE s of wall time (real time x1),
+    # the last ones at the stop; from a second before the MISSION_COUNT to the end.
+    rtt = log["rtt"]
+    k_count = max(0, len(rtt) - int((t_stop - t_count + 1.0) * RATE))
+    window, before = rtt[k_count:], rtt[:k_count]
+    print(f"upload of 1000 items: MISSION_COUNT to MISSION_ACK {t_ack - t_count:.2f} s; "
+          f"{len(window)} steps from the upload on, {int(np.isnan(window).sum())} on a held input, "
+          f"longest hold {_longest_hold(window)} step(s); whole flight: {len(rtt)} steps, "
+          f"{int(np.isnan(rtt).sum())} held, longest {_longest_hold(rtt)}; rtt median "
+          f"{np.nanmedian(rtt) * 1e6:.0f} us, p99 {np.nanpercentile(rtt, 99) * 1e6:.0f} us")
+    if _longest_hold(before) > 1:  # the real-time loop missed ticks before any upload: no verdict
+        held = int(np.isnan(before).sum())
+        pytest.skip(f"the machine is too loaded for a real-time check: {held} of {len(before)} steps "
+                    f"before the upload on a held input (longest {_longest_hold(before)})")
+    assert _longest_hold(window) <= 1  # no gap longer than two control periods

@@ -11,11 +11,13 @@ One command, one run:
   HIL_ACTUATOR_CONTROLS) over UDP on 127.0.0.1 with pymavlink packing and parsing, and nothing
   else: round trips per second, median and p99.
 
-Prints a table and one JSON line. Aims (issue 4): closed loop >= 50 % of the ping-pong rate, and
->= 5x real time at the default control rate (250 Hz). Beside them, the in-process loop (the same
-flight with no I/O) and the serial bound 1 / (1 / in-process rate + 1 / ping-pong rate): lockstep
-is strictly sequential (state k+1 needs u_k), so one step costs the plant's and the controller's
-compute plus one round trip, and the closed loop cannot beat that bound.
+Prints a table and one JSON line. Aims (issue 10, with the controller's MCAP log on, as ``launch``
+writes it): closed loop >= 50 % of the ping-pong rate (80 % hoped for), and >= 10x real time at the
+default control rate (250 Hz). The ping-pong runs before and after the closed loop and the ratio is
+taken against their mean: on a shared machine the load moves within one run. Beside them, the
+in-process loop (the same flight with no I/O) and the serial bound 1 / (1 / in-process rate +
+1 / ping-pong rate): lockstep is strictly sequential (state k+1 needs u_k), so one step costs the
+plant's and the controller's compute plus one round trip, and the closed loop cannot beat that bound.
 """
 
 from __future__ import annotations
@@ -134,29 +136,36 @@ def main() -> int:
     if args.pong is not None:
         pong(args.pong)
         return 0
-    pp = ping(args.pings)
+    pp1 = ping(args.pings)
     cl = closed_loop(args.duration, args.controller)
+    pp2 = ping(args.pings)
+    pp = {k: (pp1[k] + pp2[k]) / 2 for k in ("rate", "rtt_median_us", "rtt_p99_us")}
+    pp.update(before=pp1, after=pp2)
     ratio = cl["rate"] / pp["rate"]
     ip = in_process(args.duration, args.controller)
     rows = [
-        ("bare ping-pong (2 processes)", f"{pp['rate']:.0f}/s", f"{pp['rtt_median_us']:.0f}",
+        (f"bare ping-pong ({label})", f"{q['rate']:.0f}/s", f"{q['rtt_median_us']:.0f}",
+         f"{q['rtt_p99_us']:.0f}", "-")
+        for label, q in (("before", pp1), ("after", pp2))
+    ] + [
+        ("bare ping-pong (mean)", f"{pp['rate']:.0f}/s", f"{pp['rtt_median_us']:.0f}",
          f"{pp['rtt_p99_us']:.0f}", "-"),
         (f"in-process loop, no I/O ({args.controller})", f"{ip['rate']:.0f}/s", "-", "-",
          f"{ip['realtime_factor']:.1f}x"),
-        (f"closed loop, lockstep ({args.controller})", f"{cl['rate']:.0f}/s", f"{cl['rtt_median_us']:.0f}",
-         f"{cl['rtt_p99_us']:.0f}", f"{cl['realtime_factor']:.1f}x"),
+        (f"closed loop, lockstep, log ({args.controller})", f"{cl['rate']:.0f}/s",
+         f"{cl['rtt_median_us']:.0f}", f"{cl['rtt_p99_us']:.0f}", f"{cl['realtime_factor']:.1f}x"),
     ]
-    print(f"{'':40s} {'rate':>10s} {'median µs':>10s} {'p99 µs':>10s} {'real time':>10s}")
+    print(f"{'':44s} {'rate':>10s} {'median µs':>10s} {'p99 µs':>10s} {'real time':>10s}")
     for row in rows:
-        print(f"{row[0]:40s} {row[1]:>10s} {row[2]:>10s} {row[3]:>10s} {row[4]:>10s}")
+        print(f"{row[0]:44s} {row[1]:>10s} {row[2]:>10s} {row[3]:>10s} {row[4]:>10s}")
     bound = 1.0 / (1.0 / pp["rate"] + 1.0 / ip["rate"])  # lockstep is serial: compute + one round trip
     print(f"serial bound (in-process step + bare round trip): {bound:.0f}/s; the closed loop reaches "
           f"{100 * cl['rate'] / bound:.0f} % of it")
     print(f"closed loop / ping-pong: {100 * ratio:.0f} % (aim >= 50 %); real time: "
-          f"{cl['realtime_factor']:.1f}x (aim >= 5x at 250 Hz); resent {cl['resent']}, late {cl['late']}")
+          f"{cl['realtime_factor']:.1f}x (aim >= 10x at 250 Hz); resent {cl['resent']}, late {cl['late']}")
     print(json.dumps({"bench": "mavlink", "ping_pong": pp, "in_process": ip, "closed_loop": cl,
                       "ratio": ratio, "serial_bound": bound,
-                      "aim_ratio_met": ratio >= 0.5, "aim_realtime_met": cl["realtime_factor"] >= 5.0}))
+                      "aim_ratio_met": ratio >= 0.5, "aim_realtime_met": cl["realtime_factor"] >= 10.0}))
     return 0
 
 

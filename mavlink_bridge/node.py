@@ -14,6 +14,7 @@ application passes ``tailsitter.flightlog.FlightLog``).
 
 from __future__ import annotations
 
+import gc
 import json
 import select
 import signal
@@ -170,6 +171,11 @@ class Autopilot:
         self.hil.tick(now)
 
     def run(self) -> None:
+        # Everything loaded so far (numba, scipy, the reference) is permanent: the cyclic GC's full
+        # collections then walk only what the flight allocates, not the whole heap (a stall of tens
+        # of ms in the middle of a lockstep step otherwise).
+        gc.collect()
+        gc.freeze()
         hil_sock = self.hil_link.sock
         socks = [hil_sock] + [link.sock for link in self.gcs_links]
         by_fd = {link.sock.fileno(): link for link in self.gcs_links}

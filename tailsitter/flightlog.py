@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import gc
 import json
 import math
 import os
@@ -703,6 +704,7 @@ def _read_exact(fd: int, n: int) -> bytes | None:
 
 def _writer_main(log: _McapLog, data: int, ack: int) -> None:
     """The writer process: records in, the MCAP file out, until the close (or the pipe's end)."""
+    gc.freeze()  # the flying process's heap, inherited: not walked by this process's collections
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C stops the flight; the writer ends on the pipe
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     keep = sorted({data, ack, log._stream._fd, 2})

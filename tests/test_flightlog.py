@@ -154,7 +154,7 @@ def test_log_reads_back_with_mcaps_reader(tmp_path: Path) -> None:
 CRASH_WRITER = r"""
 import sys, numpy as np
 from tailsitter.flightlog import FlightLog
-log = FlightLog(sys.argv[1], epoch_ns=0, flush_every=0.5)
+log = FlightLog(sys.argv[1], epoch_ns=0, flush_every=0.5, background=sys.argv[2] == "1")
 last = None
 k = 0
 while True:
@@ -163,16 +163,26 @@ while True:
     log.step(t, xi, np.zeros(4), xi, None, None)
     if log.flushed_until != last:
         last = log.flushed_until
-        print(f"{last!r}", flush=True)
+        print(f"{last!r} {log.writer_pid}", flush=True)
     k += 1
 """
 
 
-def test_kill_9_keeps_every_completed_chunk(tmp_path: Path) -> None:
-    f = tmp_path / "crash.mcap"
-    proc = subprocess.Popen([PY, "-c", CRASH_WRITER, str(f)], stdout=subprocess.PIPE, text=True, cwd=ROOT,
+def _gone(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
+
+
+def _crash(f: Path, background: bool, kill_writer: bool) -> tuple[float, int | None]:
+    """Run CRASH_WRITER until it reported 5 flushes, SIGKILL it (and its writer process first, when
+    ``kill_writer``), wait for the writer to end; the last flush reported and the writer's pid."""
+    argv = [PY, "-c", CRASH_WRITER, str(f), "1" if background else "0"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
-    flushed = []
+    flushed, writer = [], None
     try:
         assert proc.stdout is not None
         deadline = time.monotonic() + 60
@@ -180,15 +190,24 @@ def test_kill_9_keeps_every_completed_chunk(tmp_path: Path) -> None:
             line = proc.stdout.readline()
             if not line:
                 break
-            flushed.append(float(line))
+            t, pid = line.split()
+            flushed.append(float(t))
+            writer = None if pid == "None" else int(pid)
     finally:
+        if kill_writer and writer is not None:
+            os.kill(writer, signal.SIGKILL)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     assert proc.returncode == -signal.SIGKILL
     assert len(flushed) >= 5, "the writer did not get going"
-    last_reported = flushed[-1]
-    # The file has no summary (the writer never finished): mcap's stream reader reads it up to the
-    # break, which is EndOfFile at a record boundary or inside the chunk being written.
+    assert (writer is not None) == background
+    deadline = time.monotonic() + 60
+    while writer is not None and not _gone(writer) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return flushed[-1], writer
+
+
+def _states_to_the_break(f: Path) -> list[dict]:
     states = []
     with f.open("rb") as fh:
         try:
@@ -197,6 +216,17 @@ def test_kill_9_keeps_every_completed_chunk(tmp_path: Path) -> None:
                     states.append(json.loads(msg.data))
         except EndOfFile:
             pass
+    return states
+
+
+@pytest.mark.parametrize("background, kill_writer", [(False, False), (True, False), (True, True)],
+                         ids=["in-process", "writer-process", "writer-process-killed-too"])
+def test_kill_9_keeps_every_completed_chunk(tmp_path: Path, background: bool, kill_writer: bool) -> None:
+    f = tmp_path / "crash.mcap"
+    last_reported, writer = _crash(f, background, kill_writer)
+    # Without a summary (the writer never finished) mcap's stream reader reads up to the break, which
+    # is EndOfFile at a record boundary or inside the chunk being written.
+    states = _states_to_the_break(f)
     ts = np.array([m["t"] for m in states])
     k = np.arange(len(ts))
     assert np.array_equal(ts, k / 250)  # contiguous from t = 0, nothing lost in between
@@ -206,6 +236,10 @@ def test_kill_9_keeps_every_completed_chunk(tmp_path: Path) -> None:
     # ... and the file ends on a chunk boundary: the last step read is a flush step (every 0.5 s).
     assert abs(ts[-1] * 2 - round(ts[-1] * 2)) < 1e-9
     assert read_log(f, (TOPIC_STATE,))[TOPIC_STATE] == states
+    if background and not kill_writer:  # the writer outlived the flying process and closed the file
+        with f.open("rb") as fh:
+            summary = make_reader(fh).get_summary()
+        assert summary is not None and summary.statistics.channel_message_counts[1] == len(states)
 
 
 def test_cli_sim_log_and_plot(tmp_path: Path) -> None:
@@ -248,6 +282,34 @@ def test_cli_sim_log_and_plot(tmp_path: Path) -> None:
     r = subprocess.run([*CLI, "plot", str(bad)], capture_output=True, text=True, cwd=ROOT,
                        env=env, timeout=120)
     assert r.returncode == 2 and "bad.mcap" in r.stderr and "MCAP" in r.stderr
+
+
+def test_writer_process_writes_what_the_process_would(tmp_path: Path) -> None:
+    """The writer process (the default) and the in-process writer give the same messages, byte for
+    byte, in the same chunks; NaNs (an undefined feed-forward, an internal) are null in both."""
+    def write(path: Path, background: bool) -> None:
+        rng = np.random.default_rng(5)
+        with FlightLog(path, epoch_ns=1_700_000_000 * 10**9, background=background) as log:
+            log.reference_path(0.0, rng.normal(size=(30, 3)))
+            for k in range(300):
+                xi, u = rng.normal(size=12), rng.normal(size=4)
+                xi_d = None if k % 7 == 0 else xi + rng.normal(scale=0.1, size=12)
+                u_ff = np.array([math.nan, 1.0, 2.0, 3.0]) if k == 3 else (None if k % 5 == 0 else u)
+                log.step(k / 250, xi, u, xi_d, u_ff, {"lam": math.nan if k == 9 else float(k), "n": k})
+                if k % 100 == 50:
+                    log.event(k / 250, f"event {k}")
+            assert (log.writer_pid is not None) == background
+
+    def messages(path: Path) -> tuple[list, int]:
+        with path.open("rb") as fh:
+            reader = make_reader(fh)
+            out = [(ch.topic, m.log_time, m.data) for _, ch, m in reader.iter_messages(log_time_order=False)]
+            return out, len(reader.get_summary().chunk_indexes)
+    write(tmp_path / "a.mcap", False)
+    write(tmp_path / "b.mcap", True)
+    a, b = messages(tmp_path / "a.mcap"), messages(tmp_path / "b.mcap")
+    assert a == b and len(a[0]) > 2000 and a[1] >= 4
+    assert all(b"NaN" not in d and b"nan" not in d for _, _, d in a[0])
 
 
 def test_messages_are_strict_json(tmp_path: Path) -> None:

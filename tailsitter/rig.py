@@ -86,6 +86,17 @@ class Rig:
             "plant", ["sitl", "--url", url or f"udpout:127.0.0.1:{self.hil_port}",
                       "--log", str(self.plant_log), *self.plant_args])
 
+    def wait_ready(self) -> None:
+        """Wait (as long as the controller lives and boots) for its ready HEARTBEAT on the GCS link:
+        for a third-party client that takes the first heartbeat, BOOT too, for a ready autopilot."""
+        from mavlink_bridge.gcs import GroundStation
+
+        g = GroundStation(self.gcs_url, alive=self.children.check)
+        try:
+            g.wait_heartbeat()
+        finally:
+            g.close()
+
     def stop(self, timeout: float = STOP_TIMEOUT) -> None:
         self.children.stop(["plant", "controller"], timeout)
 

@@ -112,7 +112,7 @@ def test_plant_heartbeat_states_launcher_and_resend(tmp_path):
     port, = free_udp_ports(1)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", port))
-    sock.settimeout(10.0)
+    sock.settimeout(120.0)  # a hang guard: the plant's start took over 10 s on a busy machine
     plant = subprocess.Popen(tailsitter("sitl", "--url", f"udpout:127.0.0.1:{port}", "--no-noise",
                                         "--resend-timeout", "0.1", "--steps", "3", "--log",
                                         str(tmp_path / "p.npz")),

@@ -64,6 +64,7 @@ m.destroy()
 def test_mavsdk_uploads_arms_starts_and_sees_the_mission_finish():
     rig = Rig(("--path", "ascending-turn", "--duration", "3"), ("--path", "ascending-turn"))
     try:
+        rig.wait_ready()  # MAVSDK takes the first heartbeat (BOOT too) for a ready autopilot
         url = rig.api_url.replace("udpin:", "udpin://")
         r = subprocess.run([sys.executable, "-c", CLIENT, url], capture_output=True, text=True, timeout=120)
     finally:

@@ -1,6 +1,7 @@
 """Compiled (numba) numerics of one DFL step (``controller.dfl``): the measured part of the jet w,
 the affine inverse equations, RIM's explicit solve and eq (21), the virtual and flat input, and
-NIM's residual for scipy.
+NIM's residual and its compiled Newton-Raphson (``nim_newton``; scipy's ``root`` on the same
+residual is the reference variant).
 
 w = (vx, vy, vz, psi, phi, theta, dpsi, dphi, dtheta, x'', y'', z'', x''', y''', z''') as in
 ``controller.dfl``. An inverse is described by one index array ``spec`` (``inverse_spec``): into w
@@ -30,7 +31,8 @@ OK = 0
 GIMBAL_LOCK = 1  # cos(phi) = 0 in the measured state
 DOMAIN = 4  # an infinite angle in the measured state (math.cos raises there)
 SINGULAR = 2  # a small_inverse block is singular (det returned)
-NOT_FINITE = 3  # the flat input is not finite
+NOT_FINITE = 3  # the flat input is not finite (or a NIM iterate)
+UNCONVERGED = 5  # NIM's Newton-Raphson did not reach its tolerance within its step limit
 # Statuses >= FLAT are flat_kernels statuses + FLAT: Upsilon is undefined at the jet.
 FLAT = 10
 
@@ -341,6 +343,44 @@ def nim_residual(x: np.ndarray, w: np.ndarray, idx: np.ndarray, target: np.ndarr
 
 
 @njit(cache=True)
+def nim_newton(x0: np.ndarray, w: np.ndarray, idx: np.ndarray, target: np.ndarray, prm: np.ndarray,
+               tol: np.ndarray, x: np.ndarray, r: np.ndarray) -> tuple[int, int]:
+    """NIM as the paper's Newton-Raphson on ``nim_residual`` from ``x0`` (the previous step's
+    solution): x <- x - Jx^-1 r until max |r| <= tol[0] (rad, rad/s) or the last step
+    max |dx| <= tol[1] (1 + max |x|), at most tol[2] steps. The iterate into ``x``, its residual
+    into ``r`` (always evaluated at the returned x): (status, Newton steps taken); status OK when
+    converged, SINGULAR where Jx is singular, NOT_FINITE where an iterate is not finite, else
+    UNCONVERGED."""
+    n = idx.shape[0]
+    Jx = np.empty((4, n))
+    ftol, xtol, maxit = tol[0], tol[1], int(tol[2])
+    x[:] = x0
+    step = np.inf
+    it = 0
+    while True:
+        nim_residual(x, w, idx, target, prm, r, Jx)
+        res, xmax = 0.0, 0.0
+        for i in range(4):
+            if isnan(r[i]) or isinf(r[i]):
+                return NOT_FINITE, it
+            res = max(res, abs(r[i]))
+        for i in range(n):
+            xmax = max(xmax, abs(x[i]))
+        if res <= ftol or step <= xtol * (1.0 + xmax):
+            return OK, it
+        if it >= maxit:
+            return UNCONVERGED, it
+        regular, dx = solve_small(Jx, r.reshape((4, 1)).copy())
+        if not regular:
+            return SINGULAR, it
+        step = 0.0
+        for i in range(n):
+            x[i] -= dx[i, 0]
+            step = max(step, abs(dx[i, 0]))
+        it += 1
+
+
+@njit(cache=True)
 def solve_small(A: np.ndarray, B: np.ndarray) -> tuple[bool, np.ndarray]:
     """(regular, X) with A X = B, Gauss-Jordan with partial pivoting (A square, small)."""
     n = A.shape[0]
@@ -505,6 +545,7 @@ precompile([
     (advance_gamma, (I8, A1, A1, F8, A1)),
     (advance_lambda, (A1, A1, A1, A1, A1, A1, A2, A2, A2, A1, I1, A1, A1, A1)),
     (nim_residual, (A1, A1, I1, A1, A1, A1, A2)),
+    (nim_newton, (A1, A1, I1, A1, A1, A1, A1, A1)),
     (project_gamma, (A1, I1, A1, A1, types.boolean, A1)),
     (advance_lambda_projected, (A1, A1, A1, A1, A1, A1, A1, I1, A1, A1, A1)),
 ])

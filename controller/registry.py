@@ -28,6 +28,7 @@ def make_controller(
     params: Mapping[str, float] | None = None,
     handover: bool = True,
     project_gamma: bool = True,
+    nim_solver: str = "newton",
 ) -> Controller:
     """Build the named controller for ``reference`` with the controller-side ``airframe``.
 
@@ -39,9 +40,12 @@ def make_controller(
     (``controller.dfl.HANDOVER``, docs/controllers.md); without, it flies its own inverse only,
     as the paper's. With ``project_gamma`` (the default) the Psi-inverse keeps the thrust-axis
     acceleration on the controller's chain (``controller.dfl.DFL._project_gamma``); without, its
-    gamma is the paper's plain integrator of nu.
+    gamma is the paper's plain integrator of nu. ``nim_solver`` is the DFLs' numerical inverse
+    (NIM, and RIM's re-seed): ``"newton"`` (the default, the compiled Newton-Raphson) or
+    ``"scipy"`` (``scipy.optimize.root``, the reference variant); ignored by the other laws.
     """
-    law = build_law(name, reference, airframe, control_rate, params, handover, project_gamma)
+    law = build_law(name, reference, airframe, control_rate, params, handover, project_gamma,
+                    nim_solver)
     if not hold_compensation:
         return law
     return HoldCompensation(law, reference, airframe, control_rate)
@@ -64,7 +68,7 @@ def _resolve(name: str, params: Mapping[str, float] | None) -> dict[str, float]:
 
 def build_law(name: str, reference: Reference, airframe: Airframe, control_rate: float,
               params: Mapping[str, float] | None = None, handover: bool = True,
-              project_gamma: bool = True) -> Controller:
+              project_gamma: bool = True, nim_solver: str = "newton") -> Controller:
     """The named control law itself, evaluated at the sampling instants."""
     p = _resolve(name, params)
     if name == "open-loop":
@@ -80,7 +84,7 @@ def build_law(name: str, reference: Reference, airframe: Airframe, control_rate:
     gains = DFLGains.paper(control_rate, q_xy=p["q_xy"], q_z=p["q_z"], r=p["r"], t_psi=p["t_psi"])
     return DFL(reference, airframe, control_rate, inverse, method,
                alpha=p.get("alpha", 100.0), gains=gains, handover=handover,
-               project_gamma=project_gamma)
+               project_gamma=project_gamma, nim_solver=nim_solver)
 
 
 def controller_gains(name: str, control_rate: float,

@@ -14,6 +14,7 @@ import pytest
 import tailsitter.experiment as experiment
 from controller.registry import ALLOCATION, make_controller
 from missions.paths import get_path
+from tailsitter.claims import evaluate, read_runs_csv
 from tailsitter.cli import main
 from tailsitter.experiment import Campaign, CampaignError, allocated_pairs, run_campaign, run_one, run_seed
 from tailsitter.simulate import simulate
@@ -212,7 +213,20 @@ def test_a_controller_blowing_up_is_a_diverged_flight(tmp_path: Path, monkeypatc
     assert s["status"] == "diverged" and "OverflowError" in s["diverged"] and "t = 0.500 s" in s["diverged"]
     assert s["steps"] == 125  # the flown part is kept: t = 0 .. 0.496 s
     with (out / "summary.csv").open() as fh:
-        assert [r["diverged"] for r in csv.DictReader(fh)] == ["2", "2"]
+        rows = list(csv.DictReader(fh))
+    assert [r["diverged"] for r in rows] == ["2", "2"]
+    # The diverged runs are results: in the summary with their MSE up to the failure ...
+    runs = [json.loads(f.read_text()) for f in sorted((out / "runs/take-off/csfl").glob("run-*.json"))]
+    assert float(rows[1]["mse_v_mean"]) == pytest.approx(np.mean([r["mse"]["v"] for r in runs]), rel=1e-12)
+    assert "| take-off | csfl | 2 | 2 |" in (out / "summary.md").read_text()
+    # ... in the per-run table with the reason ...
+    with (out / "runs.csv").open() as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 4 and {r["status"] for r in table} == {"diverged"}
+    assert all("OverflowError" in r["diverged_reason"] and r["steps"] == "125" for r in table)
+    # ... and in the convergence count of the claims.
+    conv = json.loads((out / "claims.json").read_text())["convergence"]
+    assert [(c["runs"], c["flew"], c["diverged"]) for c in conv] == [(2, 0, 2), (2, 0, 2)]
 
 
 def test_a_bug_in_a_run_is_not_hidden(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -251,3 +265,32 @@ def test_handover_switch_reaches_the_runs(tmp_path: Path) -> None:
             assert s["controller_internals"]["handovers"] >= 1.0  # onto the Psi-inverse near 0.7 s
             direct = simulate(ref, make_controller("theta-dfl-nim", ref, AF, 250.0), AF, 1.5, 1518075558)
             assert direct.mse() == s["mse"]
+
+
+def _doc_snippet() -> str:
+    """The recomputation one-liner of docs/experiment.md (the python3 -c block)."""
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "experiment.md").read_text()
+    start = doc.index("python3 -c '") + len("python3 -c '")
+    return doc[start:doc.index("\n' ", start)]
+
+
+def test_runs_csv_recomputes_the_claims(tmp_path: Path) -> None:
+    """runs.csv holds every number the claims are computed from: claims.json again from it, and the
+    documented csv + statistics snippet gives its geometric mean and wins."""
+    import subprocess
+    import sys
+
+    c = Campaign(AF, AF, ["take-off"], ["csfl", "theta-dfl-nim", "theta-dfl-rim"], runs=3, duration=1.0)
+    res = run_campaign(c, tmp_path / "r", jobs=1, progress=False, figures=False)
+    claims = json.loads((res.out / "claims.json").read_text())
+    assert json.loads(json.dumps(evaluate(read_runs_csv(res.out / "runs.csv"), c.pairs))) == claims
+    with (res.out / "runs.csv").open() as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 9 and table[0]["seed"] == str(run_seed(0, "take-off", 0))
+    assert {"saturated_T1", "limited_roll", "handovers", "reseeds", "max_error"} <= set(table[0])
+    assert table[0]["limited_roll"] != "" and table[0]["handovers"] == ""  # CSFL has no hand-over
+    argv = [sys.executable, "-c", _doc_snippet(), str(res.out), "take-off", "theta-dfl-rim", "v"]
+    out = subprocess.run(argv, capture_output=True, text=True, check=True).stdout.split()
+    row = next(r for r in claims["dfl_vs_csfl"] if r["num"] == "theta-dfl-rim")
+    assert float(out[0]) == row["v"]["ratio"]  # to the bit
+    assert (int(out[1]), int(out[2])) == (row["v"]["wins"], row["seeds"])

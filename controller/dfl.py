@@ -156,6 +156,7 @@ class DFL:
         self._nim_tol = np.array([NIM_FTOL, NIM_XTOL, float(NIM_MAXITER)])
         self.nim_solves = 0  # numerical solves so far
         self.nim_unconverged = 0  # of them, those that missed their tolerance (counted, reported)
+        self._target, self._r = np.empty(4), np.empty(4)  # NIM's work arrays
         if not alpha > 0:
             raise ValueError(f"RIM rate alpha must be positive, got {alpha}")
         self.inv = _Inverse(inverse)  # the active inverse
@@ -221,29 +222,31 @@ class DFL:
         is counted in ``nim_unconverged``; one whose residual exceeds ``NIM_FAIL`` (or is not
         finite) is a failed inverse (SingularFlatMapError)."""
         idx = self.inv.a_unknown
-        target = np.array([w[4], w[5], w[7], w[8]])  # phi, theta, dphi, dtheta
+        target = self._target
+        target[0], target[1], target[2], target[3] = w[4], w[5], w[7], w[8]  # phi, theta, dphi, dtheta
         if self.nim_solver == "newton":
-            x, r = np.empty(len(idx)), np.empty(4)
-            status, steps = kn.nim_newton(np.ascontiguousarray(self._guess, dtype=np.float64), w, idx,
-                                          target, self._prm, self._nim_tol, x, r)
+            x = np.empty(len(idx))
+            guess = np.ascontiguousarray(self._guess, dtype=np.float64)
+            status, steps, res = kn.nim_newton(guess, w, idx, target, self._prm, self._nim_tol, x, self._r)
             converged, why = status == kn.OK, _NEWTON_STATUS.get(status, "")
             self.internals = {"nim_iterations": float(steps)}
         else:
             sol = root(self._scipy_residual(w, target), self._guess, jac=True, method="hybr",
                        options={"xtol": NIM_XTOL})
-            x, r = sol.x, self._scipy_residual(w, target)(sol.x)[0]
+            x = np.ascontiguousarray(sol.x, dtype=np.float64)
+            r = self._scipy_residual(w, target)(x)[0]
+            res = float(np.abs(r).max()) if np.all(np.isfinite(r)) and np.all(np.isfinite(x)) else np.inf
             converged, why = bool(sol.success), sol.message.strip()
             self.internals = {"nim_nfev": float(sol.nfev)}
-        res = float(np.abs(r).max()) if np.all(np.isfinite(r)) else float("inf")
         self.nim_solves += 1
         if not converged:
             self.nim_unconverged += 1
-        if not np.all(np.isfinite(x)) or not res <= NIM_FAIL:
+        if not res <= NIM_FAIL:  # also NaN
             raise SingularFlatMapError(
                 f"{self.name}: numerical inverse failed ({why or 'did not converge'}), residual {res:.3g}")
         self._guess = x
         w[idx] = x
-        self.internals["nim_residual"] = res
+        self.internals["nim_residual"] = float(res)
 
     def _scipy_residual(self, w: np.ndarray, target: np.ndarray):
         """NIM's residual and its Jacobian in the unknowns, for scipy's ``root``."""

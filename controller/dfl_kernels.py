@@ -344,13 +344,13 @@ def nim_residual(x: np.ndarray, w: np.ndarray, idx: np.ndarray, target: np.ndarr
 
 @njit(cache=True)
 def nim_newton(x0: np.ndarray, w: np.ndarray, idx: np.ndarray, target: np.ndarray, prm: np.ndarray,
-               tol: np.ndarray, x: np.ndarray, r: np.ndarray) -> tuple[int, int]:
+               tol: np.ndarray, x: np.ndarray, r: np.ndarray) -> tuple[int, int, float]:
     """NIM as the paper's Newton-Raphson on ``nim_residual`` from ``x0`` (the previous step's
     solution): x <- x - Jx^-1 r until max |r| <= tol[0] (rad, rad/s) or the last step
     max |dx| <= tol[1] (1 + max |x|), at most tol[2] steps. The iterate into ``x``, its residual
-    into ``r`` (always evaluated at the returned x): (status, Newton steps taken); status OK when
-    converged, SINGULAR where Jx is singular, NOT_FINITE where an iterate is not finite, else
-    UNCONVERGED."""
+    into ``r`` (always evaluated at the returned x): (status, Newton steps taken, max |r|); status
+    OK when converged, SINGULAR where Jx is singular, NOT_FINITE where the residual is not finite,
+    else UNCONVERGED."""
     n = idx.shape[0]
     Jx = np.empty((4, n))
     ftol, xtol, maxit = tol[0], tol[1], int(tol[2])
@@ -362,17 +362,17 @@ def nim_newton(x0: np.ndarray, w: np.ndarray, idx: np.ndarray, target: np.ndarra
         res, xmax = 0.0, 0.0
         for i in range(4):
             if isnan(r[i]) or isinf(r[i]):
-                return NOT_FINITE, it
+                return NOT_FINITE, it, np.inf
             res = max(res, abs(r[i]))
         for i in range(n):
             xmax = max(xmax, abs(x[i]))
         if res <= ftol or step <= xtol * (1.0 + xmax):
-            return OK, it
+            return OK, it, res
         if it >= maxit:
-            return UNCONVERGED, it
+            return UNCONVERGED, it, res
         regular, dx = solve_small(Jx, r.reshape((4, 1)).copy())
         if not regular:
-            return SINGULAR, it
+            return SINGULAR, it, res
         step = 0.0
         for i in range(n):
             x[i] -= dx[i, 0]

@@ -534,7 +534,9 @@ def plot_paths(out: Path, pairs: Sequence[tuple[str, str]], summaries: Sequence[
         for ax in axes[:, j]:
             for h, lab in zip(*ax.get_legend_handles_labels()):
                 handles.setdefault(lab, h)
-    fig.legend(list(handles.values()), list(handles.keys()), loc="lower center", ncol=min(len(handles), 8),
+    first = ["reference", "reference at t = 0", "initial offset p(0) - p_d(0)"]
+    order = [k for k in first if k in handles] + [k for k in handles if k not in first]
+    fig.legend([handles[k] for k in order], order, loc="lower center", ncol=min(len(handles), 8),
                fontsize=8, frameon=False)
     fig.suptitle("Fig. 2: the reference paths (black) and run 0 of each controller. Every run starts off "
                  "the path by the eq (28) initial bias (std 10 m per axis; squares: the start), here\n"
@@ -739,7 +741,7 @@ def plot_takeoff(out: Path, pairs: Sequence[tuple[str, str]], summaries: Sequenc
     fig.suptitle(f"Fig. 4: {FIG4_PATH}, {' against '.join(present)} on the same seed {seed} (run {idx}, the "
                  f"median-MSE p run of {present[0]}); solid: flown, dashed: reference;\nthe run starts "
                  f"{e0:.1f} m off the path (eq (28) initial bias, std 10 m per axis)", fontsize=9)
-    fig.tight_layout(rect=(0.0, 0.05, 1.0, 0.94))
+    fig.tight_layout(rect=(0.0, 0.05, 1.0, 1.0))
     dest = out / "fig4_takeoff.png"
     fig.savefig(dest, dpi=110)
     plt.close(fig)

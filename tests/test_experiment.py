@@ -129,6 +129,8 @@ def test_tiny_campaign_files_physics_and_rerun(tmp_path: Path, capsys: pytest.Ca
     assert run_numbers(again.out) == nums
     csv_a = (out / "runs/take-off/csfl/run-001.csv").read_bytes()
     assert (again.out / "runs/take-off/csfl/run-001.csv").read_bytes() == csv_a
+    for name in ("summary.md", "summary.csv", "claims.md", "claims.json", "runs.csv"):  # byte for byte
+        assert (again.out / name).read_bytes() == (out / name).read_bytes(), name
     # ... and another base seed gives another bias.
     other = run_campaign(Campaign(AF, AF, ["take-off"], ["csfl"], runs=1, seed=1, duration=2.0),
                          tmp_path / "c", jobs=1, progress=False, figures=False)

@@ -156,6 +156,7 @@ class DFL:
         self._nim_tol = np.array([NIM_FTOL, NIM_XTOL, float(NIM_MAXITER)])
         self.nim_solves = 0  # numerical solves so far
         self.nim_unconverged = 0  # of them, those that missed their tolerance (counted, reported)
+        self.nim_restarts = 0  # Newton solves restarted from the affine equations' solution
         self._target, self._r = np.empty(4), np.empty(4)  # NIM's work arrays
         if not alpha > 0:
             raise ValueError(f"RIM rate alpha must be positive, got {alpha}")
@@ -225,11 +226,7 @@ class DFL:
         target = self._target
         target[0], target[1], target[2], target[3] = w[4], w[5], w[7], w[8]  # phi, theta, dphi, dtheta
         if self.nim_solver == "newton":
-            x = np.empty(len(idx))
-            guess = np.ascontiguousarray(self._guess, dtype=np.float64)
-            status, steps, res = kn.nim_newton(guess, w, idx, target, self._prm, self._nim_tol, x, self._r)
-            converged, why = status == kn.OK, _NEWTON_STATUS.get(status, "")
-            self.internals = {"nim_iterations": float(steps)}
+            x, converged, why, res = self._newton(w, target)
         else:
             sol = root(self._scipy_residual(w, target), self._guess, jac=True, method="hybr",
                        options={"xtol": NIM_XTOL})
@@ -247,6 +244,30 @@ class DFL:
         self._guess = x
         w[idx] = x
         self.internals["nim_residual"] = float(res)
+
+    def _newton(self, w: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, bool, str, float]:
+        """The compiled Newton-Raphson from the previous step's solution; where it fails there
+        (singular Jacobian, no convergence, a non-finite residual: a guess far from the root),
+        once more from the exact solution of the affine equations A-D (one linear solve), counted
+        in ``nim_restarts``. (x, converged, why not, max |r|)."""
+        idx = self.inv.a_unknown
+        x = np.empty(len(idx))
+        guess = np.ascontiguousarray(self._guess, dtype=np.float64)
+        status, steps, res = kn.nim_newton(guess, w, idx, target, self._prm, self._nim_tol, x, self._r)
+        total = steps
+        if status != kn.OK:
+            self.nim_restarts += 1
+            G, J = self._equations(w)
+            try:
+                guess = np.ascontiguousarray(w[idx] - np.linalg.solve(J[:, idx], G))
+            except np.linalg.LinAlgError:
+                guess = None
+            if guess is not None and np.all(np.isfinite(guess)):
+                status, steps, res = kn.nim_newton(guess, w, idx, target, self._prm, self._nim_tol, x,
+                                                   self._r)
+                total += steps
+        self.internals = {"nim_iterations": float(total)}
+        return x, status == kn.OK, _NEWTON_STATUS.get(status, ""), res
 
     def _scipy_residual(self, w: np.ndarray, target: np.ndarray):
         """NIM's residual and its Jacobian in the unknowns, for scipy's ``root``."""
@@ -420,4 +441,5 @@ class DFL:
         self.internals["handovers"] = float(self.handovers)
         self.internals["reseeds"] = float(self.reseeds)
         self.internals["nim_unconverged"] = float(self.nim_unconverged)
+        self.internals["nim_restarts"] = float(self.nim_restarts)
         return u

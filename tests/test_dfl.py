@@ -143,35 +143,48 @@ def test_compiled_newton_nim_flies_as_scipy_root(path, name):
     assert np.abs(newton.xi - ref_run.xi).max() < 1e-9
     assert np.abs(newton.u - ref_run.u).max() < 1e-9
     law = ctrl.inner
-    assert law.nim_unconverged == 0 and law.nim_solves == newton.steps
+    assert law.nim_unconverged == 0 and law.nim_restarts == 0 and law.nim_solves == newton.steps
     assert 1 <= law.internals["nim_iterations"] <= 3
 
 
 def test_unconverged_nim_is_counted_or_fails():
-    """A solve that misses its tolerance is counted in the internals, never silently accepted: one
-    Newton step from a guess 1e-3 off leaves a residual below NIM_FAIL (accepted, counted); zero
-    steps from a guess 0.05 off fail. scipy's root reporting failure is counted too."""
+    """A solve that misses its tolerance is counted in the internals, never silently accepted.
+    The compiled Newton that fails from the previous solution (here: no step allowed from a guess
+    0.05 off) restarts once from the affine equations' exact solution (counted); with tolerances
+    it cannot meet, the solve is counted unconverged and accepted only with a residual below
+    NIM_FAIL, else it fails. scipy's root reporting failure is counted too."""
     import controller.dfl as dfl
     from controller.flat import SingularFlatMapError
 
-    ref = get_path("ascending-turn")
-    s = ref.sigma(2.0)
-    truth = np.concatenate([s.p[2], s.p[3]])
-    law = DFL(ref, AF, 250, "theta", "nim")
-
-    def solve(offset: float, steps: int) -> None:
-        law._nim_tol = np.array([dfl.NIM_FTOL, dfl.NIM_XTOL, float(steps)])
+    def solve(law, path, tol, offset):
+        s = get_path(path).sigma(2.0)
+        truth = np.concatenate([s.p[2], s.p[3]])
+        law._nim_tol = np.array(tol, dtype=np.float64)
         law.gamma = truth[np.array(law.inv.gamma_idx) - 9]
         law._guess = truth[np.array(law.inv.unknown_idx) - 9] + offset
-        law._solve_nim(law._measured(flat_state(s, AF), law.gamma))
+        w = law._measured(flat_state(s, AF), law.gamma)
+        law._solve_nim(w)
+        return np.abs(w[9:15] - truth).max()
 
-    solve(1e-3, 1)
-    assert law.nim_unconverged == 1 and law.internals["nim_residual"] < dfl.NIM_FAIL
-    solve(0.0, 0)  # the guess is the solution: converged with no step
-    assert law.nim_unconverged == 1 and law.internals["nim_iterations"] == 0
-    with pytest.raises(SingularFlatMapError, match="no convergence"):
-        solve(0.05, 0)
-    assert law.nim_unconverged == 2
+    ref = get_path("ascending-turn")
+    law = DFL(ref, AF, 250, "theta", "nim")
+    assert solve(law, "ascending-turn", [dfl.NIM_FTOL, dfl.NIM_XTOL, 20], 1e-3) < 1e-9
+    assert (law.nim_restarts, law.nim_unconverged) == (0, 0)
+    assert solve(law, "ascending-turn", [dfl.NIM_FTOL, dfl.NIM_XTOL, 0], 0.05) < 1e-9
+    assert (law.nim_restarts, law.nim_unconverged) == (1, 0)
+    assert solve(law, "ascending-turn", [-1.0, -1.0, 2], 1e-3) < 1e-9  # tolerances out of reach
+    assert (law.nim_restarts, law.nim_unconverged) == (2, 1)
+    assert law.internals["nim_residual"] < dfl.NIM_FAIL
+
+    def stuck(guess, w, idx, target, prm, tol, x, r):  # a Newton that ends far from the root
+        x[:] = guess
+        return dfl.kn.UNCONVERGED, 20, 0.1
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dfl.kn, "nim_newton", stuck)
+        with pytest.raises(SingularFlatMapError, match="numerical inverse failed"):
+            solve(law, "ascending-turn", [dfl.NIM_FTOL, dfl.NIM_XTOL, 20], 0.05)
+    assert (law.nim_restarts, law.nim_unconverged) == (3, 2)
 
     class Failed:  # what scipy returns when hybrd stops without meeting xtol
         def __init__(self, x):
@@ -179,6 +192,8 @@ def test_unconverged_nim_is_counted_or_fails():
             self.message = "The iteration is not making good progress"
 
     scipy_law = DFL(ref, AF, 250, "theta", "nim", nim_solver="scipy")
+    s = ref.sigma(2.0)
+    truth = np.concatenate([s.p[2], s.p[3]])
     solution = truth[np.array(scipy_law.inv.unknown_idx) - 9]
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(dfl, "root", lambda fun, x0, **kw: Failed(solution))

@@ -570,7 +570,7 @@ def _fig3_panel(ax, k: str, paths: list[str], pairs: Sequence[tuple[str, str]], 
             bad = [s["mse"][k] for s in runs if s["status"] != "ok" and math.isfinite(s["mse"][k])]
             if bad:
                 ax.plot([x] * len(bad), bad, "x", color="red", ms=5, mew=1.2)
-            n_txt = f"{len(runs)}" + (f"\n{len(bad)} div." if bad else "")
+            n_txt = f"{len(runs)}" + (f"\n({len(bad)})" if bad else "")
             ax.annotate(n_txt, (x, 0.0), xycoords=("data", "axes fraction"), xytext=(0, 2),
                         textcoords="offset points", ha="center", va="bottom", fontsize=6.5,
                         color="red" if bad else "0.2")
@@ -602,7 +602,8 @@ def plot_mse(out: Path, pairs: Sequence[tuple[str, str]], summaries: Sequence[di
                ncol=len(ctrls) + 2, fontsize=8, frameon=False)
     fig.suptitle("Fig. 3: MSE of each run over the whole flight. Box: quartiles, black line: median, "
                  "whiskers: 1.5 IQR, dots: beyond;\nnumber under a box: its runs N (every run is in, "
-                 "a diverged one with its MSE up to the failure)", fontsize=9, y=0.995)
+                 "a diverged one with its MSE up to the failure), (k): k of them diverged", fontsize=9,
+                 y=0.995)
     fig.tight_layout(rect=(0.0, 0.035, 1.0, 1.0))
     dest = out / "fig3_mse.png"
     fig.savefig(dest, dpi=110)
@@ -637,11 +638,11 @@ def _fig5_panel(ax, rows: list[dict], k: str, summaries: Sequence[dict], bound: 
     ax.axhline(1.0, color="k", lw=0.8)
     if bound != 1.0:
         ax.axhline(bound, color="k", lw=0.8, ls="--")
-    else:  # DFL / CSFL spans decades on omega: log scale, ticks written plainly
+    wide = spread[1] > 10.0 * spread[0]
+    if bound == 1.0 or wide:  # DFL / CSFL spans decades on omega: log scale, ticks written plainly
         from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
         ax.set_yscale("log")
-        wide = spread[1] > 10.0 * spread[0]
         subs = (1.0, 2.0, 5.0) if wide else (1.0, 1.2, 1.5, 2.0, 3.0, 5.0, 7.0)
         ax.yaxis.set_major_locator(LogLocator(subs=subs))
         ax.yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
@@ -683,7 +684,7 @@ def plot_paired(out: Path, summaries: Sequence[dict], claims: dict) -> Path | No
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
     fig.suptitle("Fig. 5: the claims paired by seed: per-seed MSE ratio (dots), geometric mean and bootstrap "
                  f"95 % CI (diamond). Bound 1 (solid), claim (c)'s {C_MARGIN:g} (dashed; RIM / NIM on a "
-                 "linear scale)", fontsize=9)
+                 "linear scale unless its ratios span a decade)", fontsize=9)
     fig.tight_layout(rect=(0.0, 0.05, 1.0, 1.0))
     dest = out / "fig5_paired.png"
     fig.savefig(dest, dpi=110)

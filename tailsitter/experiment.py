@@ -66,7 +66,7 @@ RUN_CSV_COLUMNS = (
 # runs.csv: the first columns (then saturated steps per input, controller counters, the reason).
 RUNS_TABLE_COLUMNS = ("path", "controller", "run", "seed", "status", "mse_p", "mse_v", "mse_q", "mse_omega",
                       "final_error", "max_error", "initial_error", "t_final", "steps")
-COUNTERS = ("handovers", "reseeds", "nim_unconverged")  # the DFLs' event counters (and CSFL's limited_*)
+COUNTERS = ("handovers", "reseeds", "nim_unconverged", "nim_restarts")  # the DFLs' (and CSFL's limited_*)
 # Fig 4 of the paper compares these two on the take-off.
 FIG4_PATH = "take-off"
 FIG4_CONTROLLERS = ("csfl", "theta-dfl-rim")
@@ -345,7 +345,7 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 def counter_keys(internals: dict) -> list[str]:
     """The event counters among a controller's internals (CSFL's ``limited_*`` clamps, the DFLs'
-    ``handovers``, ``reseeds`` and ``nim_unconverged``); the other internals are last values, not counts."""
+    ``handovers``, ``reseeds``, ``nim_unconverged``, ``nim_restarts``); the others are last values."""
     return sorted(k for k in internals if k.startswith("limited_") or k in COUNTERS)
 
 
@@ -397,7 +397,8 @@ def write_summary(out: Path, rows: list[dict]) -> None:
         "(mean / median over every run, max over the runs flown to the end). Saturated: runs with at",
         f"least one saturated step of {' / '.join(INPUT_NAMES)}. Counters: runs in which the",
         "controller met that event at least once (CSFL: roll / pitch / airflow limits; DFL: hand-overs",
-        "between the inverses, re-seeds of RIM's proxy, NIM solves that missed their tolerance).",
+        "between the inverses, re-seeds of RIM's proxy, NIM solves that missed their tolerance or",
+        "restarted).",
         "",
         "| path | controller | runs | diverged | " + " | ".join(f"MSE {k}" for k in SUBSPACES)
         + " | final err (mean / median / max) | saturated | counters |",

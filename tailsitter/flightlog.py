@@ -733,7 +733,7 @@ def _writer_main(log: _McapLog, data: int, ack: int) -> None:
                 return
             log.apply(record)
         if log.flushed_until != before:
-            with contextlib.suppress(BlockingIOError):
+            with contextlib.suppress(OSError):  # full (the flyer reads the last one), or the flyer is gone
                 os.write(ack, struct.pack("<d", log.flushed_until))
 
 
@@ -782,14 +782,18 @@ class FlightLog:
     def writer_pid(self) -> int | None:
         return self._writer.pid if self._writer is not None else None
 
-    def _record(self, record: tuple, flush: bool) -> None:
-        if self._closed:
-            raise ValueError(f"log {self.path} is closed")
-        if self._writer is None and self.background and threading.active_count() == 1:
+    def _start_writer(self) -> None:
+        """Fork the writer process, if it is time (before the next record's flush is decided)."""
+        if self._writer is None and self.background and not self._closed and threading.active_count() == 1:
             assert self._log is not None
             self._last_flush = self._log.last_flush
             self._writer = _WriterProcess(self._log)
             self._log = None
+
+    def _record(self, record: tuple, flush: bool) -> None:
+        if self._closed:
+            raise ValueError(f"log {self.path} is closed")
+        self._start_writer()
         if self._writer is None:
             assert self._log is not None
             self._log.apply(record)
@@ -833,6 +837,7 @@ class FlightLog:
             raise ValueError(f"log {self.path}: time t = {t} is not a finite time after the epoch")
         ff = None if u_ff is None else np.asarray(u_ff, dtype=float).tolist()
         ints = {str(k): float(v) for k, v in internals.items()} if internals else None
+        self._start_writer()
         flush = t - self._last_flush >= self.flush_every - 1e-9
         if flush:
             self._last_flush = t

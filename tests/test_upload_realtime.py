@@ -79,12 +79,12 @@ def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
         assert gcs.command(ml.MAV_CMD_NAV_TAKEOFF) == ml.MAV_RESULT_ACCEPTED
         assert gcs.wait_text("into a loiter", 5.0)
         gcs.drain(0.5)
-        a, (p, v) = _line(gcs, 101, first_s=2.5)  # 100 s of straight flight
-        assert gcs.upload(a) == 0, gcs.statustexts[-3:]
+        a, (p, v) = _line(gcs, 201, first_s=2.5)  # 200 s of straight flight
+        assert gcs.upload(a, timeout=60.0) == 0, gcs.statustexts[-3:]
         assert gcs.start_mission() == ml.MAV_RESULT_ACCEPTED
         assert gcs.recv("MISSION_CURRENT", 15.0, cond=lambda m: m.mission_state == ml.MISSION_STATE_ACTIVE)
         gcs.drain(2.0)
-        b = _items(p, v, 1000, first_s=47.5, step_s=1.0)  # from A's item 46 on, along A's line
+        b = _items(p, v, 1000, first_s=90.5, step_s=1.0)  # from A's item 89 on, along its line
         n_texts = len(gcs.statustexts)
         t_count = time.monotonic()
         assert gcs.upload(b, timeout=60.0) == 0, gcs.statustexts[-3:]

@@ -107,7 +107,7 @@ def test_mission_flight(matrix, path, ctrl):
     assert r["metrics"]["max_position_error"] == pytest.approx(local["max_position_error"], rel=1e-4)
     assert r["metrics"]["final_position_error"] == pytest.approx(local["final_position_error"], rel=0.1,
                                                                   abs=0.01)
-    # the eq-28 initial bias of seed 0 is there (10 m position std): MSE_p is tens of m^2
+    # the eq (28) initial bias of seed 0 is there (10 m position std): MSE_p is tens of m^2
     assert 20 < r["metrics"]["mse_p"] < 100 and r["metrics"]["final_position_error"] < 0.5
 
 

@@ -287,18 +287,29 @@ def test_cli_sim_log_and_plot(tmp_path: Path) -> None:
 def test_writer_process_writes_what_the_process_would(tmp_path: Path) -> None:
     """The writer process (the default) and the in-process writer give the same messages, byte for
     byte, in the same chunks; NaNs (an undefined feed-forward, an internal) are null in both."""
+    # Each variant is written by a fresh process: the writer process forks only from a process with
+    # no other thread (the suite's other tests may leave threads behind in this one).
+    code = """
+import math, sys
+import numpy as np
+from tailsitter.flightlog import FlightLog
+path, background = sys.argv[1], sys.argv[2] == "1"
+rng = np.random.default_rng(5)
+with FlightLog(path, epoch_ns=1_700_000_000 * 10**9, background=background) as log:
+    log.reference_path(0.0, rng.normal(size=(30, 3)))
+    for k in range(300):
+        xi, u = rng.normal(size=12), rng.normal(size=4)
+        xi_d = None if k % 7 == 0 else xi + rng.normal(scale=0.1, size=12)
+        u_ff = np.array([math.nan, 1.0, 2.0, 3.0]) if k == 3 else (None if k % 5 == 0 else u)
+        log.step(k / 250, xi, u, xi_d, u_ff, {"lam": math.nan if k == 9 else float(k), "n": k})
+        if k % 100 == 50:
+            log.event(k / 250, f"event {k}")
+    assert (log.writer_pid is not None) == background, log.writer_pid
+"""
+
     def write(path: Path, background: bool) -> None:
-        rng = np.random.default_rng(5)
-        with FlightLog(path, epoch_ns=1_700_000_000 * 10**9, background=background) as log:
-            log.reference_path(0.0, rng.normal(size=(30, 3)))
-            for k in range(300):
-                xi, u = rng.normal(size=12), rng.normal(size=4)
-                xi_d = None if k % 7 == 0 else xi + rng.normal(scale=0.1, size=12)
-                u_ff = np.array([math.nan, 1.0, 2.0, 3.0]) if k == 3 else (None if k % 5 == 0 else u)
-                log.step(k / 250, xi, u, xi_d, u_ff, {"lam": math.nan if k == 9 else float(k), "n": k})
-                if k % 100 == 50:
-                    log.event(k / 250, f"event {k}")
-            assert (log.writer_pid is not None) == background
+        subprocess.run([sys.executable, "-c", code, str(path), "1" if background else "0"], check=True,
+                       cwd=ROOT, timeout=300)
 
     def messages(path: Path) -> tuple[list, int]:
         with path.open("rb") as fh:

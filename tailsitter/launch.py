@@ -444,6 +444,11 @@ def _child_argvs(args: argparse.Namespace, plan: LaunchPlan) -> dict[str, list[s
     plant += ["--no-noise"] if plan.seed is None else ["--seed", str(plan.seed)]
     if plan.realtime is not None:
         plant += ["--realtime", repr(plan.realtime)]
+    elif not args.interactive:
+        # A scripted lockstep flight has a known length: the plant stops by itself after the state
+        # at t = duration (steps t = 0 .. duration), so nothing is flown past the mission's end
+        # while the launcher notices it.
+        plant += ["--steps", str(round(plan.duration * args.rate) + 1)]
     return {"controller": ctrl, "plant": plant}
 
 

@@ -200,7 +200,10 @@ def test_malformed_packets_counted_and_ignored(gcs):
     s.sendto(b"\xfd\x09garbage that is not mavlink", addr)
     s.close()
     assert gcs.command(ml.MAV_CMD_NAV_LAND) == ml.MAV_RESULT_UNSUPPORTED  # still answering
-    st = gcs.recv("SYS_STATUS", 3.0, cond=lambda m: m.errors_comm >= 2)  # counted
+    # Counted: ask for SYS_STATUS (a handshake, not a wait on the 1 Hz stream, which an earlier
+    # test of this module may have changed), and read its communication error count.
+    assert gcs.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_SYS_STATUS) == ml.MAV_RESULT_ACCEPTED
+    st = gcs.recv("SYS_STATUS", 10.0, cond=lambda m: m.errors_comm >= 2)
     assert st is not None
 
 

@@ -71,6 +71,19 @@ def wire_rate(text: str) -> float:
     return rate
 
 
+def add_flight_options(parser: argparse.ArgumentParser) -> None:
+    """The in-process flight's rates and airframes, as ``tailsitter sim`` and ``experiment`` take them."""
+    from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE
+
+    parser.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
+                        help=f"control rate in Hz (default {DEFAULT_CONTROL_RATE:g})")
+    parser.add_argument("--physics-rate", type=positive("physics rate"), default=DEFAULT_PHYSICS_RATE,
+                        help=f"plant RK4 rate in Hz (default {DEFAULT_PHYSICS_RATE:g})")
+    parser.add_argument("--airframe", default=None, help="plant airframe TOML (default ux5)")
+    parser.add_argument("--controller-airframe", default=None,
+                        help="controller's model airframe TOML (default: the plant's)")
+
+
 def add_law_options(parser: argparse.ArgumentParser) -> None:
     """The switches of the control laws' additions to the paper (docs/controllers.md), as
     ``tailsitter sim`` and ``tailsitter experiment`` take them; ``law_options`` reads them."""

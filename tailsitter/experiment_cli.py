@@ -9,8 +9,15 @@ from pathlib import Path
 
 from controller.catalog import CLOSED_LOOP
 from missions.catalog import PATH_NAMES
-from tailsitter.cliutil import UsageError, add_law_options, law_options, positive, positive_int, seed_arg
-from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE
+from tailsitter.cliutil import (
+    UsageError,
+    add_flight_options,
+    add_law_options,
+    law_options,
+    positive,
+    positive_int,
+    seed_arg,
+)
 
 # The campaign's defaults (tailsitter.experiment reads them from here: this module stays cheap to
 # import, so that ``tailsitter --help`` loads none of the compiled laws).
@@ -42,13 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"base seed; run i of path P flies seed(base, P, i) (default {DEFAULT_SEED})")
     p.add_argument("--duration", type=positive("duration"), default=None,
                    help="seconds per flight (default: each path's T = 10 s)")
-    p.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
-                   help=f"control rate in Hz (default {DEFAULT_CONTROL_RATE:g})")
-    p.add_argument("--physics-rate", type=positive("physics rate"), default=DEFAULT_PHYSICS_RATE,
-                   help=f"plant RK4 rate in Hz (default {DEFAULT_PHYSICS_RATE:g})")
-    p.add_argument("--airframe", default=None, help="plant airframe TOML (default ux5)")
-    p.add_argument("--controller-airframe", default=None,
-                   help="controller's model airframe TOML (default: the plant's)")
+    add_flight_options(p)
     p.add_argument("--jobs", type=positive_int("jobs"), default=None,
                    help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",

@@ -10,8 +10,15 @@ from pathlib import Path
 
 from controller.catalog import CONTROLLER_NAMES, allocation_error
 from missions.catalog import DEFAULT_PATH, PATH_NAMES
-from tailsitter.cliutil import UsageError, add_law_options, law_options, positive, seed_arg
-from vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE, INPUT_NAMES
+from tailsitter.cliutil import (
+    UsageError,
+    add_flight_options,
+    add_law_options,
+    law_options,
+    positive,
+    seed_arg,
+)
+from vehicle.conventions import INPUT_NAMES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,13 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="fly from the exact initial state with no input perturbation")
     sim.add_argument("--duration", type=positive("duration"), default=None,
                      help="seconds to fly (default: the path's T = 10 s)")
-    sim.add_argument("--rate", type=positive("control rate"), default=DEFAULT_CONTROL_RATE,
-                     help=f"control rate in Hz (default {DEFAULT_CONTROL_RATE:g})")
-    sim.add_argument("--physics-rate", type=positive("physics rate"), default=DEFAULT_PHYSICS_RATE,
-                     help=f"plant RK4 rate in Hz (default {DEFAULT_PHYSICS_RATE:g})")
-    sim.add_argument("--airframe", default=None, help="plant airframe TOML (default ux5)")
-    sim.add_argument("--controller-airframe", default=None,
-                     help="controller's model airframe TOML (default: the plant's)")
+    add_flight_options(sim)
     sim.add_argument("--force", action="store_true",
                      help="fly a controller on a path where table III says its inverse is singular")
     add_law_options(sim)

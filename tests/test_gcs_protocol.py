@@ -191,20 +191,23 @@ def test_modes_and_param_refused_while_armed(gcs):
 
 def test_malformed_packets_counted_and_ignored(gcs):
     gcs.recv("HEARTBEAT", 3.0, cond=lambda m: m.get_srcComponent() == 1)
-    addr = next(iter(gcs.conn.clients))  # the controller's GCS socket
+    # The controller's GCS socket is among the addresses that sent to this port (in a full run a
+    # finished test's process may have sent here too): the two bad datagrams go to each of them.
+    addrs = list(gcs.conn.clients)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     bad = bytearray(gcs.mav.command_long_encode(1, 1, ml.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
                     .pack(gcs.mav))
     bad[-1] ^= 0xFF  # bad checksum
-    s.sendto(bytes(bad), addr)
-    s.sendto(b"\xfd\x09garbage that is not mavlink", addr)
+    for addr in addrs:
+        s.sendto(bytes(bad), addr)
+        s.sendto(b"\xfd\x09garbage that is not mavlink", addr)
     s.close()
     assert gcs.command(ml.MAV_CMD_NAV_LAND) == ml.MAV_RESULT_UNSUPPORTED  # still answering
     # Counted: ask for SYS_STATUS (a handshake, not a wait on the 1 Hz stream, which an earlier
     # test of this module may have changed), and read its communication error count.
     assert gcs.command(ml.MAV_CMD_REQUEST_MESSAGE, ml.MAVLINK_MSG_ID_SYS_STATUS) == ml.MAV_RESULT_ACCEPTED
     st = gcs.recv("SYS_STATUS", 10.0, cond=lambda m: m.errors_comm >= 2)
-    assert st is not None
+    assert st is not None, f"no SYS_STATUS counting the 2 bad datagrams sent to {addrs}"
 
 
 def test_table_iii_refusal_at_arming():

@@ -8,7 +8,9 @@
 
 Nothing here opens a socket or encodes a frame: the fields are plain numbers, so both the plant
 process (``tailsitter/plant_process.py``) and the bridge (``mavlink_bridge/``) call these functions with
-pymavlink doing the framing. Quantisation is that of the wire's integer fields (degE7, mm, cm/s,
+pymavlink doing the framing. The two that run every control step, ``hil_fields`` and ``hil_to_state``,
+are compiled (``*_jit``, numba, the same operations as the Python they replaced: the same bits,
+tests/test_hil_wire.py). Quantisation is that of the wire's integer fields (degE7, mm, cm/s,
 mG) and float32 for the rest.
 """
 
@@ -16,12 +18,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from math import sqrt
+from typing import Any
 
 import numpy as np
+from numba import njit, types
 
 from tailsitter_sitl.vehicle.airframe import Airframe
-from tailsitter_sitl.vehicle.frames import enu_to_ned, ned_frd_quaternion, paper_angles, rotation, yaw_ned
-from tailsitter_sitl.vehicle.geodesy import Home, geodetic_to_ned, ned_to_geodetic
+from tailsitter_sitl.vehicle.frames import (
+    enu_to_ned,
+    ned_frd_quaternion_jit,
+    paper_angles_jit,
+    rotation,
+    unit_quaternion,
+    yaw_ned,
+)
+from tailsitter_sitl.vehicle.geodesy import Home, geodetic_to_ned_at, ned_to_geodetic_at
+from tailsitter_sitl.vehicle.jit import A1, F8, precompile
 
 G_MAVLINK = 9.80665  # m/s^2 per G of the accelerometer fields (not the model's g)
 INT16_MAX = 32767
@@ -65,6 +77,11 @@ def _clamp_int16(v: float) -> int:
     return int(max(-INT16_MAX, min(INT16_MAX, round(v))))
 
 
+_clamp_int16_jit = njit(cache=True)(_clamp_int16)
+ned_to_geodetic_jit = njit(cache=True)(ned_to_geodetic_at)  # (the same source: the same bits)
+geodetic_to_ned_jit = njit(cache=True)(geodetic_to_ned_at)
+
+
 def state_to_hil(
     xi: np.ndarray,
     time_usec: int,
@@ -75,6 +92,24 @@ def state_to_hil(
     return HilState(*hil_fields(xi, time_usec, home, specific_force_body))
 
 
+@njit(cache=True)
+def hil_fields_jit(xi: np.ndarray, lat0: float, lon0: float, alt0: float, fx: float, fy: float, fz: float,
+                   has_force: bool) -> tuple:
+    """``hil_fields`` after ``time_usec`` (compiled): xi, the home, the specific force (FLU, m/s^2)."""
+    x, y, z, psi, phi, theta = xi[0], xi[1], xi[2], xi[3], xi[4], xi[5]
+    vx, vy, vz, wx, wy, wz = xi[6], xi[7], xi[8], xi[9], xi[10], xi[11]
+    lat, lon, alt = ned_to_geodetic_jit(y, x, -z, lat0, lon0, alt0)
+    speed_cms = min(UINT16_MAX, round(100.0 * sqrt(vx * vx + vy * vy + vz * vz)))
+    ax = ay = az = 0
+    if has_force:
+        k = 1000.0 / G_MAVLINK
+        ax, ay, az = _clamp_int16_jit(k * fx), _clamp_int16_jit(-k * fy), _clamp_int16_jit(-k * fz)
+    return (ned_frd_quaternion_jit(psi, phi, theta), wx, -wy, -wz,
+            round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
+            _clamp_int16_jit(100.0 * vy), _clamp_int16_jit(100.0 * vx), _clamp_int16_jit(-100.0 * vz),
+            speed_cms, speed_cms, ax, ay, az)
+
+
 def hil_fields(
     xi: np.ndarray,
     time_usec: int,
@@ -82,25 +117,23 @@ def hil_fields(
     specific_force_body: np.ndarray | tuple[float, float, float] | None = None,
 ) -> tuple:
     """HIL_STATE_QUATERNION's fields, in the message's order, of the paper state ``xi`` at ``time_usec``
-    (the plant packs them each step: ``mavlink_bridge.frames.HIL_STATE``).
+    (the plant packs them each step: ``mavlink_bridge.frames.HIL_STATE``; compiled: ``hil_fields_jit``).
 
     ``specific_force_body`` is the accelerometer's reading, (f / m) in the paper's body frame
     (FLU, m/s^2); it goes on the wire as FRD in mG of 9.80665 m/s^2 (zero when None).
     Airspeed: no wind and no air-density model, so indicated = true = |v|.
     """
-    x, y, z, psi, phi, theta, vx, vy, vz, wx, wy, wz = np.asarray(xi, dtype=float).tolist()
-    lat, lon, alt = ned_to_geodetic(y, x, -z, home)
-    speed_cms = min(UINT16_MAX, round(100.0 * sqrt(vx * vx + vy * vy + vz * vz)))
+    xi = np.ascontiguousarray(xi, dtype=np.float64)
+    if xi.shape != (12,):
+        raise ValueError(f"the state needs 12 values, got shape {xi.shape}")
     if specific_force_body is None:
-        ax = ay = az = 0
+        fx = fy = fz = 0.0
     else:
-        fx, fy, fz = np.asarray(specific_force_body, dtype=float).tolist()
-        k = 1000.0 / G_MAVLINK
-        ax, ay, az = _clamp_int16(k * fx), _clamp_int16(-k * fy), _clamp_int16(-k * fz)
-    return (int(time_usec), ned_frd_quaternion(psi, phi, theta), wx, -wy, -wz,
-            round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
-            _clamp_int16(100.0 * vy), _clamp_int16(100.0 * vx), _clamp_int16(-100.0 * vz),
-            speed_cms, speed_cms, ax, ay, az)
+        f0, f1, f2 = specific_force_body
+        fx, fy, fz = float(f0), float(f1), float(f2)
+    fields = hil_fields_jit(xi, float(home.lat), float(home.lon), float(home.alt), fx, fy, fz,
+                            specific_force_body is not None)
+    return (int(time_usec),) + fields
 
 
 def hil_state_problem(msg: object) -> str | None:
@@ -133,22 +166,36 @@ def state_problem(xi: np.ndarray) -> str | None:
     return None
 
 
+@njit(cache=True)
+def hil_to_state_jit(w: float, x: float, y: float, z: float, lat: float, lon: float, alt: float,
+                     vx: float, vy: float, vz: float, p: float, q: float, r: float, lat0: float, lon0: float,
+                     alt0: float, psi_hint: float) -> np.ndarray:
+    """``hil_to_state`` of the fields (compiled); psi NaN when the quaternion has no length."""
+    psi, phi, theta = paper_angles_jit(w, x, y, z, psi_hint)
+    north, east, down = geodetic_to_ned_jit(lat * 1e-7, lon * 1e-7, alt * 1e-3, lat0, lon0, alt0)
+    xi = np.empty(12)
+    xi[0], xi[1], xi[2], xi[3], xi[4], xi[5] = east, north, -down, psi, phi, theta
+    xi[6], xi[7], xi[8] = vy * 0.01, vx * 0.01, (0.0 - vz) * 0.01  # (an integer field: no -0.0)
+    xi[9], xi[10], xi[11] = p, -q, -r
+    return xi
+
+
 def hil_to_state(msg: object, home: Home, psi_hint: float = 0.0) -> np.ndarray:
     """The paper state xi of a HIL_STATE_QUATERNION (a pymavlink message or a ``HilState``).
 
     The wire carries heading modulo a turn: psi is unwrapped to the branch nearest ``psi_hint``
-    (pass the previous psi to follow a path that turns more than half a turn).
+    (pass the previous psi to follow a path that turns more than half a turn). Compiled:
+    ``hil_to_state_jit``; ValueError for a quaternion without length.
     """
-    psi, phi, theta = paper_angles(msg.attitude_quaternion, psi_hint)  # type: ignore[attr-defined]
-    north, east, down = geodetic_to_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, home)  # type: ignore[attr-defined]
-    return np.array(
-        [
-            east, north, -down, psi, phi, theta,
-            msg.vy * 0.01, msg.vx * 0.01, -msg.vz * 0.01,  # type: ignore[attr-defined]
-            msg.rollspeed, -msg.pitchspeed, -msg.yawspeed,  # type: ignore[attr-defined]
-        ],
-        dtype=float,
-    )
+    m: Any = msg
+    q = m.attitude_quaternion
+    xi = hil_to_state_jit(float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(m.lat), float(m.lon),
+                          float(m.alt), float(m.vx), float(m.vy), float(m.vz), float(m.rollspeed),
+                          float(m.pitchspeed), float(m.yawspeed), float(home.lat), float(home.lon),
+                          float(home.alt), float(psi_hint))
+    if xi[3] != xi[3]:
+        unit_quaternion(q)  # its ValueError for a quaternion without length (zero, NaN)
+    return xi  # type: ignore[no-any-return]
 
 
 def specific_force_from_hil(msg: object) -> np.ndarray:
@@ -193,3 +240,4 @@ def launcher_specific_force(xi: np.ndarray, g: float) -> np.ndarray:
     return r.T @ np.array([0.0, 0.0, g])
 
 
+precompile([(hil_fields_jit, (A1, F8, F8, F8, F8, F8, F8, types.boolean)), (hil_to_state_jit, (F8,) * 17)])

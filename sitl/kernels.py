@@ -1,5 +1,6 @@
 """Compiled (numba) RK4 hold of the plant: eq (1), eq (2) and eq (3) (``vehicle.kernels.xi_dot_into``)
-integrated with the input held, clipped to the airframe's limits. Status codes as in ``vehicle.kernels``."""
+integrated with the input held, clipped to the airframe's limits; the accelerometer's specific force.
+Status codes as in ``vehicle.kernels``."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from math import isinf, isnan
 import numpy as np
 from numba import njit
 
+from tailsitter_sitl.vehicle.frames import rotation_rows_jit
 from tailsitter_sitl.vehicle.jit import A1, F8, I1, I8, precompile
 from tailsitter_sitl.vehicle.kernels import GIMBAL_LOCK, NON_FINITE, OK, xi_dot_into
 
@@ -52,4 +54,19 @@ def rk4_hold(xi: np.ndarray, u: np.ndarray, du: np.ndarray, lo: np.ndarray, hi: 
     return OK, 0.0
 
 
-precompile([(rk4_hold, (A1, A1, A1, A1, A1, I1, I8, F8, A1, A1, A1))])
+@njit(cache=True, error_model="numpy")
+def specific_force(xi: np.ndarray, u: np.ndarray, prm: np.ndarray, g: float, rate: np.ndarray
+                   ) -> tuple[int, float, float, float]:
+    """(status, f / m in body FLU) at ``xi`` with the input ``u`` applied: R^T (v' + g e_z), v' from
+    eq (4)'s state derivative (``xi_dot_into``'s status; the force is zero unless OK)."""
+    st = xi_dot_into(xi, u, prm, rate)
+    if st != OK:
+        return st, 0.0, 0.0, 0.0
+    ax, ay, az = rate[6], rate[7], rate[8]
+    az += g
+    r = rotation_rows_jit(xi[3], xi[4], xi[5])
+    return (OK, r[0] * ax + r[3] * ay + r[6] * az, r[1] * ax + r[4] * ay + r[7] * az,
+            r[2] * ax + r[5] * ay + r[8] * az)
+
+
+precompile([(rk4_hold, (A1, A1, A1, A1, A1, I1, I8, F8, A1, A1, A1)), (specific_force, (A1, A1, A1, F8, A1))])

@@ -8,11 +8,11 @@ import numpy as np
 
 from tailsitter_sitl.sitl import ground as contact
 from tailsitter_sitl.sitl.kernels import rk4_hold
+from tailsitter_sitl.sitl.kernels import specific_force as specific_force_jit
 from tailsitter_sitl.vehicle import kernels
 from tailsitter_sitl.vehicle.airframe import Airframe
 from tailsitter_sitl.vehicle.conventions import DEFAULT_PHYSICS_RATE, INPUT_NAMES, STATE_NAMES
 from tailsitter_sitl.vehicle.dynamics import NonFiniteError, check_finite, gimbal_lock_error, xi_dot_checked
-from tailsitter_sitl.vehicle.frames import rotation_rows
 from tailsitter_sitl.vehicle.noise import NO_NOISE, Uncertainty
 
 
@@ -106,14 +106,13 @@ class Plant:
 
     def specific_force(self) -> tuple[float, float, float]:
         """The accelerometer's reading f / m (body FLU, m/s^2) at the state with the applied input:
-        the acceleration of eq (4)'s state derivative plus g up, R^T (v' + g e_z)."""
-        d = xi_dot_checked(self.xi, self.u_applied, self._params, self._rate)
-        ax, ay, az = d[6:9].tolist()
-        psi, phi, theta = self.xi[3:6].tolist()
-        az += self.airframe.g
-        r = rotation_rows(psi, phi, theta)
-        return (r[0] * ax + r[3] * ay + r[6] * az, r[1] * ax + r[4] * ay + r[7] * az,
-                r[2] * ax + r[5] * ay + r[8] * az)
+        the acceleration of eq (4)'s state derivative plus g up, R^T (v' + g e_z) (compiled:
+        ``sitl.kernels.specific_force``)."""
+        status, fx, fy, fz = specific_force_jit(self.xi, self.u_applied, self._params, self.airframe.g,
+                                                self._rate)
+        if status in (kernels.GIMBAL_LOCK, kernels.DOMAIN):  # raised as the dynamics raises them
+            xi_dot_checked(self.xi, self.u_applied, self._params, self._rate)
+        return fx, fy, fz
 
     # -- ground contact (sitl/ground.py) ------------------------------------------------------------
     def _near_ground(self, n: int) -> bool:

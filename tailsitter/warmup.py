@@ -11,7 +11,8 @@ from collections.abc import Callable
 from tailsitter_sitl.vehicle.jit import cache_warm
 
 # The modules whose import compiles every kernel of the two SITL processes.
-KERNEL_MODULES = tuple(f"tailsitter_sitl.{m}" for m in ("sitl.plant", "controller.flat", "controller.dfl"))
+KERNEL_MODULES = tuple(f"tailsitter_sitl.{m}" for m in ("sitl.plant", "controller.flat", "controller.dfl",
+                                                               "mavlink_bridge.wire"))
 
 
 def warm(log: Callable[[str], None] | None = None) -> float:

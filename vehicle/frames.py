@@ -8,7 +8,9 @@
 * Wraps: ``wrap_angle`` maps to [-pi, pi); ``unwrap_angle`` picks the branch nearest a hint.
 
 ``rotation_rows`` is plain Python; ``rotation_rows_jit`` is the same source compiled by numba for
-the kernels (same IEEE operations in the same order, so the same bits).
+the kernels (same IEEE operations in the same order, so the same bits); so are
+``rotation_to_quaternion_jit`` and ``unwrap_angle_jit``. ``ned_frd_quaternion`` and ``paper_angles``
+(the HIL link's, every step) are compiled (``*_jit``), their Python functions call them.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from math import asin, atan2, cos, pi, sin, sqrt
 
 import numpy as np
 from numba import njit
+
+from tailsitter_sitl.vehicle.jit import F8, precompile
 
 TWO_PI = 2.0 * pi
 P_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -66,6 +70,9 @@ def rotation_to_quaternion(r) -> tuple[float, float, float, float]:
     return float(w), float(x), float(y), float(z)
 
 
+rotation_to_quaternion_jit = njit(cache=True)(rotation_to_quaternion)
+
+
 def unit_quaternion(q: tuple[float, float, float, float] | np.ndarray) -> tuple[float, float, float, float]:
     """The quaternion (w, x, y, z) normalised; ValueError without length (zero, NaN)."""
     w, x, y, z = (float(c) for c in q)
@@ -96,28 +103,48 @@ def enu_flu_quaternion(psi: float, phi: float, theta: float) -> tuple[float, flo
     return (w1 * cy - y1 * sy, x1 * cy - z1 * sy, w1 * sy + y1 * cy, z1 * cy + x1 * sy)
 
 
-def ned_frd_quaternion(psi: float, phi: float, theta: float) -> tuple[float, float, float, float]:
-    """(w, x, y, z), w >= 0, of the MAVLink attitude (FRD -> NED): P_ENU_NED R D_FLU_FRD."""
-    r = rotation_rows(psi, phi, theta)
+@njit(cache=True)
+def ned_frd_quaternion_jit(psi: float, phi: float, theta: float) -> tuple[float, float, float, float]:
+    """(w, x, y, z), w >= 0, of the MAVLink attitude (FRD -> NED): P_ENU_NED R D_FLU_FRD (compiled)."""
+    r = rotation_rows_jit(psi, phi, theta)
     # P R D takes R's rows (1, 0, -2) and columns (0, -1, -2).
-    return rotation_to_quaternion((
+    return rotation_to_quaternion_jit((
         (r[3], -r[4], -r[5]),
         (r[0], -r[1], -r[2]),
         (-r[6], r[7], r[8]),
     ))
 
 
+def ned_frd_quaternion(psi: float, phi: float, theta: float) -> tuple[float, float, float, float]:
+    """(w, x, y, z), w >= 0, of the MAVLink attitude (FRD -> NED): P_ENU_NED R D_FLU_FRD."""
+    return ned_frd_quaternion_jit(float(psi), float(phi), float(theta))  # type: ignore[no-any-return]
+
+
+@njit(cache=True)
+def paper_angles_jit(w: float, x: float, y: float, z: float, psi_hint: float) -> tuple[float, float, float]:
+    """``paper_angles`` of the quaternion (w, x, y, z), compiled: NaNs when it has no length."""
+    n = sqrt(w * w + x * x + y * y + z * z)
+    if not n > 0.0:
+        return np.nan, np.nan, np.nan
+    w, x, y, z = w / n, x / n, y / n, z / n
+    phi = asin(max(-1.0, min(1.0, 2 * (y * z + w * x))))
+    psi = atan2(1 - 2 * (x * x + z * z), -(2 * (x * y - w * z)))
+    theta = atan2(2 * (x * z - w * y), 1 - 2 * (x * x + y * y))
+    return unwrap_angle_jit(psi, psi_hint), phi, theta
+
+
 def paper_angles(q: tuple[float, float, float, float] | np.ndarray, psi_hint: float = 0.0) -> np.ndarray:
     """(psi, phi, theta) of a MAVLink (FRD -> NED) quaternion; psi on the branch nearest ``psi_hint``.
 
     From the entries of r = P_ENU_NED R(q) D_FLU_FRD (body FLU -> world ENU) that the angles need,
-    in closed form (R as ``quaternion_to_rotation``): r[2, 1] = R[2, 1], r[0, 1] = -R[1, 1],
-    r[1, 1] = -R[0, 1], r[2, 0] = -R[2, 0], r[2, 2] = R[2, 2]. The HIL decode runs it every step."""
-    w, x, y, z = unit_quaternion(q)
-    phi = asin(max(-1.0, min(1.0, 2 * (y * z + w * x))))
-    psi = atan2(1 - 2 * (x * x + z * z), -(2 * (x * y - w * z)))
-    theta = atan2(2 * (x * z - w * y), 1 - 2 * (x * x + y * y))
-    return np.array([unwrap_angle(psi, psi_hint), phi, theta])
+    in closed form (R as ``quaternion_to_rotation``, q normalised as ``unit_quaternion``): r[2, 1] =
+    R[2, 1], r[0, 1] = -R[1, 1], r[1, 1] = -R[0, 1], r[2, 0] = -R[2, 0], r[2, 2] = R[2, 2]. The HIL
+    decode runs it every step, compiled (``paper_angles_jit``)."""
+    w, x, y, z = (float(c) for c in q)
+    angles = paper_angles_jit(w, x, y, z, float(psi_hint))
+    if angles[0] != angles[0]:
+        unit_quaternion(q)  # its ValueError for a quaternion without length (zero, NaN)
+    return np.array(angles)
 
 
 def mavlink_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
@@ -154,6 +181,12 @@ def unwrap_angle(a: float, hint: float) -> float:
     return a + TWO_PI * round((hint - a) / TWO_PI)
 
 
+unwrap_angle_jit = njit(cache=True)(unwrap_angle)
+
+
 def yaw_ned(psi: float) -> float:
     """MAVLink yaw (from north, clockwise, in [-pi, pi)) of a heading psi (from east, counter-clockwise)."""
     return wrap_angle(pi / 2.0 - psi)
+
+
+precompile([(ned_frd_quaternion_jit, (F8, F8, F8)), (paper_angles_jit, (F8, F8, F8, F8, F8))])

@@ -109,7 +109,7 @@ def precompile(kernels: Sequence[tuple[Any, tuple]]) -> None:
 # caches of all of them are dropped and rebuilt.
 KERNEL_SOURCES = ("controller/_flat_codegen.py", "controller/flat_kernels.py", "controller/kernels.py",
                   "controller/dfl_kernels.py", "vehicle/kernels.py", "sitl/kernels.py", "vehicle/frames.py",
-                  "vehicle/jit.py")
+                  "vehicle/geodesy.py", "mavlink_bridge/wire.py", "vehicle/jit.py")
 _checked = False
 
 

@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
 
 from tailsitter_sitl.log_schemas import (  # noqa: F401 - re-exported: the log's names are flightlog's too
     BODY_FRAME,
@@ -118,7 +117,8 @@ class _DirectStream:
     3. 9 bytes turning that previous end into a record readers skip.
     So a process killed at any point (even ``kill -9``) leaves a file that ``mcap.reader.make_reader``
     opens (no summary: it reads it linearly) with every committed chunk. ``tell()`` counts the
-    provisional ends as part of the data, so the summary's offsets stay right.
+    provisional ends as part of the data, so the summary's offsets stay right. The MCAP writer may
+    seek back within what it wrote since the last commit (it fills in a chunk's length after the chunk).
     """
 
     def __init__(self, path: Path) -> None:
@@ -127,18 +127,32 @@ class _DirectStream:
         self._path = path
         self._part: Path | None = path.with_name(f".{path.name}.part")
         self._fd = os.open(self._part, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._pos = 0  # logical position: what tell() says (the buffer's end)
+        self._pos = 0  # logical position of the buffer's end
+        self._cur = 0  # the writer's position (tell, seek): at the end but while it patches a length
         self._buf = bytearray()
         self._base = 0  # file offset of the buffer's first byte
         self._tail_at: int | None = None  # file offset of the provisional end before the buffer
 
     def write(self, data: bytes) -> int:
-        self._buf += data
-        self._pos += len(data)
+        at = self._cur
+        if at == self._pos:  # appended (the common case)
+            self._buf += data
+        elif at >= self._base:  # the writer patching what it wrote since the last commit (a length)
+            i = at - self._base
+            self._buf[i:i + len(data)] = data
+        else:
+            raise OSError(f"MCAP stream: a write at {at}, before the last commit at {self._base}")
+        self._cur = at + len(data)
+        self._pos = max(self._pos, self._cur)
         return len(data)
 
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        base = {os.SEEK_SET: 0, os.SEEK_CUR: self._cur, os.SEEK_END: self._pos}[whence]
+        self._cur = base + offset
+        return self._cur
+
     def tell(self) -> int:
-        return self._pos
+        return self._cur
 
     def flush(self) -> None:
         pass
@@ -170,6 +184,7 @@ class _DirectStream:
             self._tail_at = self._pos
             self._pos += len(_TAIL)
             self._base = self._pos
+        self._cur = self._pos
 
     def close(self) -> None:
         if self._fd >= 0:
@@ -257,13 +272,20 @@ class _McapLog:
         self.path = Path(path)
         if not self.path.parent.exists():
             raise FileNotFoundError(f"log {self.path}: folder {self.path.parent} does not exist")
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        from foxglove import Channel, Context, Schema, open_mcap
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        comp = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}
         if compression not in comp:
             raise ValueError(f"compression must be one of {', '.join(comp)}, got {compression!r}")
         self._stream = _DirectStream(self.path)
-        self._w = Writer(self._stream, chunk_size=4 * 1024 * 1024,  # type: ignore[arg-type]  # a file-like
-                         compression=comp[compression])
-        self._w.start(profile="", library="tailsitter-sitl")
+        # The Foxglove SDK's MCAP writer (compiled): a third of the cost per message of mcap's Python
+        # writer. One context per log, no compression threads (the writer process stays one thread).
+        self._context = Context()
+        options = MCAPWriteOptions(compression=comp[compression], profile="", chunk_size=4 * 1024 * 1024,
+                                   compression_threads=0)
+        self._w = open_mcap(self._stream, context=self._context,  # type: ignore[arg-type]  # a file-like
+                            writer_options=options)
         self.epoch_ns = int(epoch_ns if epoch_ns is not None else time.time_ns() // 10**9 * 10**9)
         self.flush_every = float(flush_every)
         self.trail_dt = float(trail_dt)
@@ -272,21 +294,23 @@ class _McapLog:
         self.closed = False
         self._trail = _PathTrail()
         self.messages = 0
-        self._ch: dict[str, int] = {}
         self._controller_templates: dict[tuple[str, ...], str] = {}
-        self._schema_ids: dict[str, int] = {}
-        for topic, schema in TOPIC_SCHEMAS.items():
-            sid = self._schema_ids.get(schema["title"])
-            if sid is None:
-                sid = self._schema_ids[schema["title"]] = self._w.register_schema(
-                    schema["title"], "jsonschema", json.dumps(schema).encode())
-            self._ch[topic] = self._w.register_channel(topic, "json", sid)
+        schemas: dict[str, Any] = {}
+        for schema in TOPIC_SCHEMAS.values():
+            if schema["title"] not in schemas:
+                schemas[schema["title"]] = Schema(name=schema["title"], encoding="jsonschema",
+                                                  data=json.dumps(schema).encode())
+        self._ch: dict[str, Any] = {
+            topic: Channel(topic, message_encoding="json", schema=schemas[schema["title"]],
+                           context=self._context)
+            for topic, schema in TOPIC_SCHEMAS.items()
+        }
         meta = {
             "frame": "world = the paper's ENU frame (z up); base_link = body FLU",
             "epoch_ns": str(self.epoch_ns),
             **(metadata or {}),
         }
-        self._w.add_metadata("tailsitter", {k: str(v) for k, v in meta.items()})
+        self._w.write_metadata("tailsitter", {k: str(v) for k, v in meta.items()})
         self._w.flush()
         self._stream.commit()
 
@@ -296,7 +320,7 @@ class _McapLog:
         return ns, {"sec": ns // 10**9, "nsec": ns % 10**9}
 
     def _add(self, topic: str, ns: int, data: bytes) -> None:
-        self._w.add_message(self._ch[topic], log_time=ns, publish_time=ns, data=data)
+        self._ch[topic].log(data, log_time=ns)
         self.messages += 1
         if self.live_addr is not None:
             if self.live is None:
@@ -429,7 +453,7 @@ class _McapLog:
         tr = self._trail
         if len(tr.points) >= 2:
             self.line(tr.last_sample, f"flown/{tr.segment:05d}", np.array(tr.points), FLOWN_COLOR, 0.3)
-        self._w.finish()
+        self._w.close()
         self._stream.commit(final=True)
         self._stream.close()
         self.closed = True

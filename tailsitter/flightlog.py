@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
 from tailsitter_sitl.log_schemas import (  # noqa: F401 - re-exported: the log's names are flightlog's too
     BODY_FRAME,
@@ -82,22 +83,10 @@ def attitude_quaternion(psi: float, phi: float, theta: float) -> tuple[float, fl
     return x, y, z, w
 
 
-def _nan_to_null(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _nan_to_null(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_nan_to_null(v) for v in obj]
-    return obj
-
-
 def _dumps(msg: dict[str, Any]) -> bytes:
-    """Strict JSON: a NaN or infinity (e.g. an undefined feed-forward) is written as null."""
-    try:
-        return json.dumps(msg, allow_nan=False).encode()
-    except ValueError:
-        return json.dumps(_nan_to_null(msg), allow_nan=False).encode()
+    """Strict JSON (orjson): a NaN or infinity (e.g. an undefined feed-forward) is written as null;
+    floats as the shortest text that reads back to the same double."""
+    return orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -214,43 +203,30 @@ class _PathTrail:
     segment: int = 0
 
 
-# ---- preformatted JSON: the per-step messages ----------------------------------------------------
-# A control step writes 7-8 messages of fixed fields: %-templates with json.dumps's spacing and %r
-# (the float repr json.dumps writes) give the same text as json.dumps of the dict at a third of its
-# cost. A value that is not finite takes the slow form (null, as _dumps writes it).
+# ---- the per-step messages -------------------------------------------------------------------------
+# A control step writes 7-8 messages of fixed fields, each a dict of plain floats encoded by orjson
+# (``_dumps``): five times faster than json.dumps or %-templates of float reprs, and the log's writer
+# runs beside the lockstep loop on the same CPUs (docs/performance.md).
 
-
-def _template(fields: tuple[str, ...]) -> str:
-    return "{" + ", ".join(f"{json.dumps(n)}: %r" for n in fields) + "}"
-
-
-_XYZ = '{"x": %r, "y": %r, "z": %r}'
-_XYZW = '{"x": %r, "y": %r, "z": %r, "w": %r}'
-_STAMP = '"timestamp": {"sec": %d, "nsec": %d}'
-_STATE_T = _template(("t",) + STATE_FIELDS)
-_INPUT_T = _template(("t",) + INPUT_FIELDS)
-_REFERENCE_T = _template(("t",) + STATE_FIELDS + tuple(f"{n}_ff" for n in INPUT_FIELDS))
-_ERROR_T = _template(("t",) + tuple(f"e_{n}" for n in STATE_FIELDS) + ("position", "attitude"))
-_POSE_T = ("{" + _STAMP + f', "frame_id": {json.dumps(WORLD_FRAME)}, "pose": {{"position": ' + _XYZ
-           + ', "orientation": ' + _XYZW + "}}")
-_TF_T = ("{" + _STAMP + f', "parent_frame_id": {json.dumps(WORLD_FRAME)}, "child_frame_id": '
-         f'{json.dumps(BODY_FRAME)}, "translation": ' + _XYZ + ', "rotation": ' + _XYZW + "}")
+_STATE_KEYS = ("t",) + STATE_FIELDS
+_INPUT_KEYS = ("t",) + INPUT_FIELDS
+_REFERENCE_KEYS = ("t",) + STATE_FIELDS + tuple(f"{n}_ff" for n in INPUT_FIELDS)
+_ERROR_KEYS = ("t",) + tuple(f"e_{n}" for n in STATE_FIELDS) + ("position", "attitude")
 _NAN4 = (math.nan,) * 4
 REFERENCE_COLOR = (0.1, 0.8, 0.2, 1.0)  # green
 FLOWN_COLOR = (1.0, 0.3, 0.1, 1.0)  # orange
 
 
-def _num(v: Any) -> Any:
-    if isinstance(v, int):
-        return v
-    return repr(v) if math.isfinite(v) else "null"
+def _record(keys: tuple[str, ...], values: tuple) -> bytes:
+    """The JSON object of ``keys`` and ``values`` (a non-finite value is null)."""
+    return orjson.dumps(dict(zip(keys, values)))
 
 
-def _fmt(template: str, values: tuple) -> bytes:
-    """``template % values`` as strict JSON: a non-finite value is written as null."""
-    if math.isfinite(sum(values)):  # NaN and inf propagate through the sum (an overflow only costs speed)
-        return (template % values).encode()
-    return (template.replace("%r", "%s") % tuple(_num(v) for v in values)).encode()
+def _pose(stamp: dict[str, int], frame: str, p: tuple, q: tuple) -> dict[str, Any]:
+    """A foxglove.PoseInFrame of position ``p`` (x, y, z) and quaternion ``q`` (x, y, z, w)."""
+    return {"timestamp": stamp, "frame_id": frame,
+            "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]},
+                     "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}}
 
 
 # ---- the writer ----------------------------------------------------------------------------------
@@ -294,7 +270,6 @@ class _McapLog:
         self.closed = False
         self._trail = _PathTrail()
         self.messages = 0
-        self._controller_templates: dict[tuple[str, ...], str] = {}
         schemas: dict[str, Any] = {}
         for schema in TOPIC_SCHEMAS.values():
             if schema["title"] not in schemas:
@@ -394,29 +369,30 @@ class _McapLog:
         ns = self.epoch_ns + int(round(t * 1e9))
         sec, nsec = divmod(ns, 10**9)
         add = self._add
-        add(TOPIC_STATE, ns, _fmt(_STATE_T, (t, *xi)))
-        add(TOPIC_INPUT, ns, _fmt(_INPUT_T, (t, *u)))
+        add(TOPIC_STATE, ns, _record(_STATE_KEYS, (t, *xi)))
+        add(TOPIC_INPUT, ns, _record(_INPUT_KEYS, (t, *u)))
         tr = self._trail
         sample = t - tr.last_sample >= self.trail_dt - 1e-9
         if sample or not self.vehicle.lean:
-            pose = (sec, nsec, xi[0], xi[1], xi[2], *attitude_quaternion(xi[3], xi[4], xi[5]))
-            add(TOPIC_POSE, ns, _fmt(_POSE_T, pose))
-            add(TOPIC_TF, ns, _fmt(_TF_T, pose))
+            stamp = {"sec": sec, "nsec": nsec}
+            q = attitude_quaternion(xi[3], xi[4], xi[5])
+            pose = _pose(stamp, WORLD_FRAME, xi, q)
+            add(TOPIC_POSE, ns, orjson.dumps(pose))
+            p, r = pose["pose"]["position"], pose["pose"]["orientation"]
+            add(TOPIC_TF, ns, orjson.dumps({"timestamp": stamp, "parent_frame_id": WORLD_FRAME,
+                                            "child_frame_id": BODY_FRAME, "translation": p, "rotation": r}))
         if xi_d is not None:
-            add(TOPIC_REFERENCE, ns, _fmt(_REFERENCE_T, (t, *xi_d, *(u_ff if u_ff is not None else _NAN4))))
+            ff = u_ff if u_ff is not None else _NAN4
+            add(TOPIC_REFERENCE, ns, _record(_REFERENCE_KEYS, (t, *xi_d, *ff)))
             e = [a - b for a, b in zip(xi, xi_d)]
             e[3:6] = [wrap_angle(v) for v in e[3:6]]
             position = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
             attitude = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
-            add(TOPIC_ERROR, ns, _fmt(_ERROR_T, (t, *e, position, attitude)))
-            ref_pose = (sec, nsec, xi_d[0], xi_d[1], xi_d[2], *attitude_quaternion(xi_d[3], xi_d[4], xi_d[5]))
-            add(TOPIC_REF_POSE, ns, _fmt(_POSE_T, ref_pose))
+            add(TOPIC_ERROR, ns, _record(_ERROR_KEYS, (t, *e, position, attitude)))
+            q_d = attitude_quaternion(xi_d[3], xi_d[4], xi_d[5])
+            add(TOPIC_REF_POSE, ns, orjson.dumps(_pose({"sec": sec, "nsec": nsec}, WORLD_FRAME, xi_d, q_d)))
         if internals:
-            keys = tuple(internals)
-            tmpl = self._controller_templates.get(keys)
-            if tmpl is None:
-                tmpl = self._controller_templates[keys] = _template(("t",) + keys)
-            add(TOPIC_CONTROLLER, ns, _fmt(tmpl, (t, *internals.values())))
+            add(TOPIC_CONTROLLER, ns, _record(("t", *internals), (t, *internals.values())))
         # The flown path: one LINE_STRIP entity per flush interval (each starts where the last ended).
         if sample:
             tr.points.append((xi[0], xi[1], xi[2]))

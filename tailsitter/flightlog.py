@@ -280,6 +280,8 @@ class _McapLog:
                            context=self._context)
             for topic, schema in TOPIC_SCHEMAS.items()
         }
+        # each channel's compiled log call (what ``Channel.log`` calls for bytes, without its checks)
+        self._logs = {topic: ch.base.log for topic, ch in self._ch.items()}
         meta = {
             "frame": "world = the paper's ENU frame (z up); base_link = body FLU",
             "epoch_ns": str(self.epoch_ns),
@@ -295,7 +297,7 @@ class _McapLog:
         return ns, {"sec": ns // 10**9, "nsec": ns % 10**9}
 
     def _add(self, topic: str, ns: int, data: bytes) -> None:
-        self._ch[topic].log(data, log_time=ns)
+        self._logs[topic](data, ns)
         self.messages += 1
         if self.live_addr is not None:
             if self.live is None:

@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from pymavlink.generator import mavcrc
 
 _V2_HEADER = struct.Struct("<BBBBBBBHB")  # as pymavlink's MAVLink_header.pack (MAVLink 2)
+_CRC = struct.Struct("<H")
 _HEADER_LEN, _CRC_LEN = 10, 2
 MAGIC_V2 = 253
 
@@ -57,31 +58,24 @@ class Codec:
         tips = [sum(lengths[:w]) for w in range(len(lengths))]
         self._read = [(tips[orders[d]], lengths[orders[d]]) for d in range(len(orders))]
         self._write = sorted(range(len(orders)), key=lambda d: orders[d])  # declared index per wire slot
-        self._arrays = [lengths[orders[d]] > 1 for d in self._write]
+        self._array_slots = [i for i, d in enumerate(self._write) if lengths[orders[d]] > 1][::-1]
 
     def payload(self, fields: tuple) -> bytes:
         """The full payload of the declared-order ``fields``."""
-        flat: list = []
-        for d, is_array in zip(self._write, self._arrays):
-            if is_array:
-                flat.extend(fields[d])
-            else:
-                flat.append(fields[d])
+        flat = [fields[d] for d in self._write]
+        for slot in self._array_slots:  # (from the last: the slots before it stay where they are)
+            flat[slot:slot + 1] = flat[slot]
         return self.unpacker.pack(*flat)
 
     def pack(self, mav: Any, *fields: Any) -> bytes:
         """The frame ``msgtype(*fields).pack(mav)`` gives (signed through pymavlink when signing is on)."""
         if mav.signing.sign_outgoing:
             return self.msgtype(*fields).pack(mav)  # type: ignore[no-any-return]
-        payload = self.payload(fields)
-        plen = len(payload)
-        while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 truncation, as pymavlink's _pack
-            plen -= 1
+        payload = self.payload(fields).rstrip(b"\0") or b"\0"  # MAVLink 2 truncation, as pymavlink's _pack
         m = self.msgid
-        head = _V2_HEADER.pack(MAGIC_V2, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, m & 0xFFFF,
-                               m >> 16)
-        body = head + payload[:plen]
-        return body + struct.pack("<H", _crc(body[1:] + self.crc_extra))
+        body = _V2_HEADER.pack(MAGIC_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                               m & 0xFFFF, m >> 16) + payload
+        return body + _CRC.pack(_crc(body[1:] + self.crc_extra))
 
     def message(self, data: bytes) -> Any:
         """The pymavlink message of ``data``, one unsigned frame of this type whose CRC was checked."""

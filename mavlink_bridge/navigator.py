@@ -73,6 +73,7 @@ from tailsitter_sitl.missions.vtol import VtolReference
 from tailsitter_sitl.vehicle.airframe import Airframe
 from tailsitter_sitl.vehicle.conventions import period_usec
 from tailsitter_sitl.vehicle.geodesy import Home, geodetic_to_ned
+from tailsitter_sitl.vehicle.kernels import all_finite
 
 RETRY_DT = 0.5  # s of flight between tries to join a mission from the loiter
 BUILD_S0, BUILD_PER_ITEM = 0.3, 0.01  # s of wall time a mission check is first expected to take
@@ -844,8 +845,8 @@ class Navigator:
             self._unfinished = (f, xi)
             return self.vtol.output(f.t, xi, True, f.u)
         try:
-            u = np.asarray(f.controller.step(f.t, xi), dtype=np.float64)
-            if u.shape != (4,) or not np.all(np.isfinite(u)):
+            u = np.ascontiguousarray(f.controller.step(f.t, xi), dtype=np.float64)
+            if u.shape != (4,) or not all_finite(u):
                 raise ValueError(f"controller output {u!r} is not 4 finite numbers")
             f.u = u
         except (ValueError, ArithmeticError) as exc:  # hold the last input, say so once

@@ -204,15 +204,18 @@ def specific_force_from_hil(msg: object) -> np.ndarray:
     return np.array([msg.xacc * k, -msg.yacc * k, -msg.zacc * k])  # type: ignore[attr-defined]
 
 
+_ZEROS12 = (0.0,) * 12
+
+
 def input_to_controls(u: np.ndarray, airframe: Airframe) -> list[float]:
     """HIL_ACTUATOR_CONTROLS.controls (16 floats) of u = (T1, T2, delta1, delta2).
 
     Values beyond [-1, 1] (inputs past the scale) and negative thrust are sent as they are; the
     plant applies the airframe's limits. Channels 4..15 are zero.
     """
-    t1, t2, d1, d2 = (float(v) for v in u)
+    t1, t2, d1, d2 = np.asarray(u, dtype=np.float64).tolist()
     ts, ds = airframe.thrust_scale, airframe.deflection_scale
-    return [t1 / ts, t2 / ts, d1 / ds, d2 / ds] + [0.0] * 12
+    return [t1 / ts, t2 / ts, d1 / ds, d2 / ds, *_ZEROS12]
 
 
 def controls_to_input(controls: list[float] | tuple[float, ...], airframe: Airframe) -> np.ndarray:

@@ -55,6 +55,7 @@ class Plant:
         self._hi = np.array(airframe.input_max)
         self._params = kernels.airframe_params(airframe)
         self._rate = np.empty(12)  # specific_force's state derivative
+        self._substeps = (math.nan, 0)  # (dt, physics steps) of the last control period checked
         self.saturated = np.zeros(4, dtype=np.int64)  # control intervals clipped, per channel
         self.steps = 0  # physics steps taken
         self.u_applied = np.zeros(4)
@@ -72,9 +73,12 @@ class Plant:
             self.min_tail_height = contact.tail_height(self.xi, ground)
 
     def substeps(self, dt: float) -> int:
+        if dt == self._substeps[0]:  # (the control period: every step)
+            return self._substeps[1]
         n = round(dt / self.dt)
         if n < 1 or abs(n * self.dt - dt) > 1e-9 * max(1.0, dt):
             raise ValueError(f"control period {dt} s is not a multiple of the physics step {self.dt} s")
+        self._substeps = (dt, n)
         return n
 
     def step(self, u: np.ndarray, dt: float) -> np.ndarray:

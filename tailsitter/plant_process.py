@@ -55,6 +55,7 @@ from tailsitter_sitl.vehicle.airframe import Airframe
 from tailsitter_sitl.vehicle.conventions import DEFAULT_CONTROL_RATE, DEFAULT_PHYSICS_RATE, period_usec
 from tailsitter_sitl.vehicle.dynamics import GimbalLockError, NonFiniteError
 from tailsitter_sitl.vehicle.geodesy import Home
+from tailsitter_sitl.vehicle.kernels import all_finite
 from tailsitter_sitl.vehicle.noise import NO_NOISE, PAPER_EQ28, streams
 
 DEFAULT_PLANT_URL = "udpout:127.0.0.1:4560"
@@ -233,7 +234,7 @@ class PlantProcess:
     def _apply(self, m: object, rtt: float) -> None:
         """Use the answer ``m`` for the current step: release, or step, or stay held."""
         u = wire.controls_to_input(m.controls, self.airframe)  # type: ignore[attr-defined]
-        if not np.isfinite(u).all():  # a bad answer: hold the last input, say so once
+        if not all_finite(u):  # a bad answer: hold the last input, say so once
             self.stats.bad_inputs += 1
             if self.stats.bad_inputs == 1:
                 logger.warning(f"non-finite HIL_ACTUATOR_CONTROLS for time_usec "

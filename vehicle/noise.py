@@ -14,13 +14,16 @@ class Uncertainty:
     state_std: tuple[float, ...]
     input_std: tuple[float, ...]
 
+    def __post_init__(self) -> None:  # the input's deviations as an array once (the plant draws every step)
+        object.__setattr__(self, "_input_std", np.asarray(self.input_std, dtype=np.float64))
+
     def sample_initial_state(self, xi_d0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """xi(0) ~ N(xi_d(0), Sigma_xixi)."""
         return xi_d0 + rng.standard_normal(12) * np.asarray(self.state_std)
 
     def sample_input(self, rng: np.random.Generator) -> np.ndarray:
         """d upsilon ~ N(0, Sigma_upsilon upsilon), drawn once per control interval."""
-        return rng.standard_normal(4) * np.asarray(self.input_std)
+        return rng.standard_normal(4) * self._input_std  # type: ignore[attr-defined, no-any-return]
 
 
 # eq (28): Sigma_xixi = diag(I3 1e2, I3 1e-4, 0, 0, 0, 0, 0, 0); Sigma_uu = diag(I2 1e-2, I2 1e-8).

@@ -183,12 +183,17 @@ class Link:
     def url(self) -> str:
         return self.endpoint.url
 
-    def recv(self) -> list:
+    def recv(self, limit: int | None = None) -> list:
         """Every message waiting on the socket from the link's peer (never blocks); malformed
-        packets and datagrams from other addresses counted and dropped (module docstring)."""
+        packets and datagrams from other addresses counted and dropped (module docstring).
+
+        ``limit``: read at most that many datagrams (the rest stay queued for the next call). A
+        lockstep loop reads one per ``select``: it saves the read that would find the queue empty."""
         out: list = []
         now: float | None = None
-        while True:
+        reads = 0
+        while limit is None or reads < limit:
+            reads += 1
             try:
                 data, addr = self.sock.recvfrom(MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
@@ -217,6 +222,7 @@ class Link:
                 out.append(m)
                 if self.tlog is not None:
                     self._record(m.get_msgbuf())
+        return out
 
     def _parse(self, data: bytes) -> list:
         """The valid messages of one datagram (bad frames counted)."""

@@ -187,7 +187,9 @@ class Autopilot:
                                 f"{msg.get_type()} ignored: {type(exc).__name__}: {exc}"[:200])
 
     def _serve_hil(self, now: float) -> None:
-        msgs = self.hil_link.recv()
+        # lockstep: one datagram per wake-up (the loop's next select comes back at once for another);
+        # real time: all that is queued, so that only the newest state is flown
+        msgs = self.hil_link.recv(None if self.realtime else 1)
         if self.realtime and len(msgs) > 1:  # behind a real-time plant: only its newest state is flown
             msgs = self.hil.newest(msgs)
         for msg in msgs:

@@ -316,8 +316,8 @@ class PlantProcess:
                     self.stats.resent += 1
                     deadline = now + self.resend_timeout
                 r, _, _ = select.select([sock], [], [], max(0.0, deadline - now))
-                if r:
-                    hit = self._take(self.link.recv(), want)
+                if r:  # one datagram per select (another queued one makes the next select return at once)
+                    hit = self._take(self.link.recv(1), want)
             self.stats.bad_packets = self.link.bad_packets
             now = time.perf_counter()
             self._answered(now)

@@ -9,13 +9,16 @@ same navigator (airframe, home, laws) as at the fork; each check goes to it pick
 runs there, and its results come back (the reference, the join, the error, the log's path line, the
 wall time). The loop polls the pipe from its tick, never blocks on it.
 
-A result is read and unpickled on a thread of the controller, not on the loop: a 1,000-item
-reference is about 3.3 MB pickled, and C ``pickle.loads`` of it holds the GIL for about 34 ms
-(measured at load 8), beyond two control periods. The thread reads the bytes (no GIL while it
-waits on the pipe) and unpickles them with the pure-Python unpickler under a 0.5 ms GIL switch
-interval, so the loop takes the GIL back within 0.5 ms at any time; the loop's ``poll`` only takes
-finished results from a queue.
-
+A result is read and unpickled on a thread of the controller, not on the loop, and in pieces: a
+1,000-item result is about 3.7 MB pickled, and one C ``pickle.loads`` of it holds the GIL for 6-34 ms
+(quiet machine to load 8), beyond a control period; the pure-Python unpickler (which lets the loop
+take the GIL back) took 135-165 ms of the loop's CPU share for it, and the real-time loop missed
+ticks all along (tests/test_upload_realtime.py). So the worker pickles a result split (``split_dumps``):
+every list longer than ``PIECE_ITEMS`` goes in pieces of that many items and every large numpy array
+in a piece of its own, each its own pickle, and
+the reader thread loads the pieces one by one with C ``pickle.loads`` (``split_loads``), each well
+under a millisecond, so the loop waits at most that long for the GIL. The reader waits on the pipe
+without the GIL; the loop's ``poll`` only takes finished results from a queue.
 The worker runs at nice +10: with the machine's cores busy, a build competes with the loop for CPU,
 and the loop's answers matter more than the build's speed (real time adapts its lead to the
 measured build time; lockstep holds the plant meanwhile).
@@ -34,17 +37,18 @@ import multiprocessing
 import os
 import pickle
 import queue
-import sys
 import threading
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from tailsitter_sitl.missions.items import MissionError
 
 WORKER_NICE = 10  # the worker's nice increment (CFS weight about a tenth of the loop's)
-READ_SWITCH_INTERVAL = 0.0005  # s: the GIL switch interval while the reader thread unpickles a result
+PIECE_ITEMS = 64  # list items per piece of a split result (64 mission items load in about 0.3 ms)
+PIECE_BYTES = 1 << 18  # a numpy array larger than this is a piece of its own (0.25 MB: a copy, ~0.05 ms)
 RESULT_FIELDS = ("ref", "join", "error", "path_points", "wall", "targets")
 
 
@@ -53,6 +57,72 @@ def _portable_error(exc: Exception | None) -> Exception | None:
     if exc is None or isinstance(exc, MissionError):
         return exc
     return MissionError(None, f"check failed: {type(exc).__name__}: {exc}", mavlink.MAV_MISSION_ERROR)
+
+
+class _SplitPickler(pickle.Pickler):
+    """Pickles ``root`` with every list longer than PIECE_ITEMS (but ``root`` itself) as pieces of
+    PIECE_ITEMS items and every numpy array larger than PIECE_BYTES as a piece, each a pickle of its
+    own appended to ``pieces`` before the pickles that refer to them (so they load in order); an object
+    met twice is one piece (``known``: one object again)."""
+
+    def __init__(self, file: io.BytesIO, root: object, pieces: list[bytes], memo: dict[int, Any]) -> None:
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self.root, self.pieces, self.known = root, pieces, memo
+
+    def persistent_id(self, obj: Any) -> Any:
+        if obj is self.root:
+            return None
+        kind = type(obj)
+        if kind is list and len(obj) > PIECE_ITEMS:
+            known = self.known.get(id(obj))
+            if known is None:
+                ids = tuple(_split(obj[i:i + PIECE_ITEMS], self.pieces, self.known)
+                            for i in range(0, len(obj), PIECE_ITEMS))
+                known = self.known[id(obj)] = (obj, ("list", ids))  # (obj kept: its id stays its own)
+            return known[1]
+        if kind is np.ndarray and obj.nbytes > PIECE_BYTES:
+            known = self.known.get(id(obj))
+            if known is None:
+                known = self.known[id(obj)] = (obj, ("array", (_split(obj, self.pieces, self.known),)))
+            return known[1]
+        return None
+
+
+def _split(obj: Any, pieces: list[bytes], memo: dict[int, Any]) -> int:
+    buf = io.BytesIO()
+    _SplitPickler(buf, obj, pieces, memo).dump(obj)
+    pieces.append(buf.getvalue())
+    return len(pieces) - 1
+
+
+def split_dumps(obj: Any) -> list[bytes]:
+    """``obj`` pickled in pieces (module docstring); the last piece is ``obj``'s own."""
+    pieces: list[bytes] = []
+    _split(obj, pieces, {})
+    return pieces
+
+
+def split_loads(pieces: list[bytes]) -> Any:
+    """The object of ``split_dumps``'s pieces, loaded one piece per C ``pickle.loads``."""
+    objs: list[Any] = []
+    lists: dict[tuple, list] = {}
+
+    def load(pid: Any) -> Any:
+        kind, ids = pid
+        if kind == "array":
+            return objs[ids[0]]
+        if kind != "list":
+            raise pickle.UnpicklingError(f"unknown piece reference {kind!r}")
+        whole = lists.get(ids)
+        if whole is None:
+            whole = lists[ids] = [x for i in ids for x in objs[i]]
+        return whole
+
+    for piece in pieces:
+        unpickler = pickle.Unpickler(io.BytesIO(piece))
+        unpickler.persistent_load = load  # type: ignore[assignment]
+        objs.append(unpickler.load())
+    return objs[-1]
 
 
 def _serve(run_check: Callable[[Any], None], conn: Any) -> None:
@@ -71,25 +141,26 @@ def _serve(run_check: Callable[[Any], None], conn: Any) -> None:
         run_check(check)
         check.error = _portable_error(check.error)
         try:
-            conn.send((key, {name: getattr(check, name) for name in RESULT_FIELDS}))
+            pieces = split_dumps((key, {name: getattr(check, name) for name in RESULT_FIELDS}))
         except Exception as exc:  # noqa: BLE001 - e.g. a result that does not pickle: said as the error
             error = MissionError(None, f"check result not sent: {exc}", mavlink.MAV_MISSION_ERROR)
-            conn.send((key, {"ref": None, "join": None, "path_points": None, "wall": check.wall,
-                             "targets": None, "error": error}))
+            pieces = split_dumps((key, {"ref": None, "join": None, "path_points": None, "wall": check.wall,
+                                        "targets": None, "error": error}))
+        conn.send(len(pieces))
+        for piece in pieces:
+            conn.send_bytes(piece)
 
 
 def _read(conn: Any, results: queue.SimpleQueue) -> None:
-    """The reader thread: each result unpickled off the loop (module docstring), then queued."""
+    """The reader thread: each result read and loaded off the loop, in pieces (module docstring)."""
     while True:
         try:
-            data = conn.recv_bytes()
+            pieces = [conn.recv_bytes() for _ in range(conn.recv())]
         except (EOFError, OSError):
             return  # (the worker is gone: poll fails its checks)
-        before = sys.getswitchinterval()
-        sys.setswitchinterval(READ_SWITCH_INTERVAL)
-        gc.disable()  # no collection inside the unpickling (it would hold the GIL over all its objects)
+        gc.disable()  # no collection inside the loading (it would hold the GIL over all its objects)
         try:
-            results.put(pickle._Unpickler(io.BytesIO(data)).load())  # type: ignore[attr-defined]
+            results.put(split_loads(pieces))
         except Exception as exc:  # noqa: BLE001 - a result that does not unpickle: the checks fail in poll
             results.put((None, f"a check result did not unpickle: {type(exc).__name__}: {exc}"))
         finally:
@@ -97,7 +168,6 @@ def _read(conn: Any, results: queue.SimpleQueue) -> None:
             # the full collections on the loop do not walk its tens of thousands of objects.
             gc.freeze()
             gc.enable()
-            sys.setswitchinterval(before)
 
 
 class CheckWorker:

@@ -9,6 +9,7 @@ float32 on the wire and may be NaN where MAVLink allows it (e.g. param4 yaw of a
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -125,6 +126,12 @@ class MissionItem:
         if math.isnan(self.z):
             raise MissionError(seq, "z (altitude) must not be NaN", FIELD_RESULT["z"])
 
+    def __reduce__(self) -> tuple:
+        """Pickled as its field values (the mission check's worker process gets 1,000 items at a
+        time, pickled on the loop: a quarter of the default's cost), restored without the checks
+        it passed when it was built."""
+        return (_restore_item, (_item_fields(self),))
+
     # ---- views --------------------------------------------------------------------------------
     @property
     def lat(self) -> float:
@@ -206,3 +213,14 @@ def check_sequence(items: list[MissionItem] | tuple[MissionItem, ...]) -> None:
             raise MissionError(it.seq, f"mission_type {it.mission_type} is not a flight mission "
                                f"(MAV_MISSION_TYPE_MISSION = {MAV_MISSION_TYPE_MISSION})",
                                FIELD_RESULT["mission_type"])
+
+
+_FIELD_NAMES = tuple(f.name for f in fields(MissionItem))
+_item_fields = operator.attrgetter(*_FIELD_NAMES)
+
+
+def _restore_item(values: tuple) -> MissionItem:
+    """The item of ``MissionItem.__reduce__``'s values (they passed its checks once already)."""
+    item = object.__new__(MissionItem)
+    item.__dict__.update(zip(_FIELD_NAMES, values))
+    return item

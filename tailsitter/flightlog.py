@@ -65,6 +65,9 @@ from tailsitter_sitl.vehicle.geodesy import Home, ned_to_geodetic
 from tailsitter_sitl.vehicle_model import vehicle_entity
 
 LIVE_EVERY = 0.04  # s of simulated time between two batches to the writer when serving live (25 Hz)
+# ... and otherwise: a batch is pickled on the flying process's loop, so small ones often (25 steps at
+# 250 Hz: about 1 ms) rather than a chunk's worth at once (up to 5 ms: a real-time loop's missed tick)
+SEND_EVERY = 0.1
 # The writer process runs at idle priority (SCHED_IDLE: only on CPU time nothing else wants, so a
 # lockstep loop keeps both cores of a small machine) while it is at most WRITER_LAG_S of simulated
 # time behind the flying process; further behind, the flying process raises it to normal priority
@@ -759,7 +762,7 @@ class FlightLog:
         flush = t - self._last_flush >= self.flush_every - 1e-9
         if flush:
             self._last_flush = t
-        if self.live is not None and not flush and t - self._last_send >= LIVE_EVERY - 1e-9:
+        if not flush and t - self._last_send >= (LIVE_EVERY if self.live is not None else SEND_EVERY) - 1e-9:
             flush = True  # to the writer now (the chunks stay every flush_every: the writer decides them)
         if flush:
             self._last_send = t

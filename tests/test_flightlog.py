@@ -17,6 +17,7 @@ import pytest
 from mcap.reader import make_reader
 
 from tailsitter_sitl.flightlog import (
+    SEND_EVERY,
     STATE_FIELDS,
     TOPIC_CONTROLLER,
     TOPIC_ERROR,
@@ -229,8 +230,10 @@ def test_kill_9_keeps_every_completed_chunk(tmp_path: Path, background: bool, ki
     assert all(m["x"] == float(i) for i, m in zip(k, states))
     # Everything up to the last flush the writer reported is there...
     assert ts[-1] >= last_reported - 1e-12
-    # ... and the file ends on a chunk boundary: the last step read is a flush step (every 0.5 s).
-    assert abs(ts[-1] * 2 - round(ts[-1] * 2)) < 1e-9
+    # ... and the file ends on a chunk boundary: the last step read is a flush step (every 0.5 s);
+    # a writer that outlived the flying process closed it with every batch it got (every SEND_EVERY).
+    boundary = SEND_EVERY if background and not kill_writer else 0.5
+    assert abs(ts[-1] / boundary - round(ts[-1] / boundary)) < 1e-9
     assert read_log(f, (TOPIC_STATE,))[TOPIC_STATE] == states
     if background and not kill_writer:  # the writer outlived the flying process and closed the file
         with f.open("rb") as fh:

@@ -66,8 +66,8 @@ def _longest_hold(rtt: np.ndarray) -> int:
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "issue 10 open: B is accepted (7 of 7 runs at load 1, 2026-12-17 night) and the loop's results "
-    "load in pieces, but 5 of 6 accepted runs held 2-3 inputs in a row, around the check's submission "
+    "issue 10 open: B is accepted (7 of 7 runs at load 1, 2026-12-17 night) and the check's results "
+    "load in pieces, but 6 of those 7 runs held 2-5 inputs in a row, around the check's submission "
     "(pickled on the loop, 3.5 ms) and its acceptance (docs/performance.md): not yet reliable"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     launch = path_items(get_path("ascending-turn"), HOME, 4)
@@ -97,7 +97,7 @@ def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
         # in its join from the loiter (a turn): B's first leg from a state mid-turn to a point a
         # kilometre or more down the line was refused as infeasible (a propeller beyond 40 N) in
         # every run where B's upload was quick. So B is uploaded once A's item 10 is reached (with
-        # item 2, B was refused at its first leg, T1 = 40.3 N at t = 30.5 s, in 4 of 5 runs once the
+        # item 2, B was refused at its first leg, T1 = 40.3 N at t = 30.5 s, in 7 of 10 runs once the
         # checks got faster; with item 10 accepted in 7 of 7: docs/performance.md).
         assert gcs.recv("MISSION_ITEM_REACHED", 60.0, cond=lambda m: m.seq >= 10), gcs.statustexts[-3:]
         # From A's item 149 on, along its line: in real time B replaces A at a t0 ahead of the

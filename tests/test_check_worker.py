@@ -1,0 +1,97 @@
+"""The mission check's results cross from the worker process in pieces (mavlink_bridge/check_worker.py):
+``split_loads(split_dumps(x))`` is ``x`` (values, shared objects, a real mission reference), and no
+piece holds a long list or a large array whole, so that no one ``pickle.loads`` on the controller's
+reader thread holds the GIL for long."""
+
+import io
+import math
+import pickle
+
+import numpy as np
+
+from tailsitter_sitl.mavlink_bridge.check_worker import PIECE_BYTES, PIECE_ITEMS, split_dumps, split_loads
+from tailsitter_sitl.missions.items import MAV_CMD_NAV_WAYPOINT, MissionItem
+from tailsitter_sitl.missions.reference import build_reference, enu_to_latlon_e7
+from tailsitter_sitl.vehicle.airframe import load_airframe
+from tailsitter_sitl.vehicle.geodesy import Home
+
+HOME = Home()
+
+
+def _line(n: int) -> list[MissionItem]:
+    items = []
+    for k in range(n):
+        lat, lon, z = enu_to_latlon_e7(np.array([15.0 * (k + 1), 0.0, 30.0]), HOME)
+        items.append(MissionItem(seq=k, frame=6, command=MAV_CMD_NAV_WAYPOINT, param4=math.nan, x=lat, y=lon,
+                                 z=z))
+    return items
+
+
+def _longest_list_and_largest_array(piece: bytes) -> tuple[int, int]:
+    """The longest list and the largest array (bytes) a piece holds itself (the pieces it refers to
+    loaded as None)."""
+    unpickler = pickle.Unpickler(io.BytesIO(piece))
+    unpickler.persistent_load = lambda pid: None
+    longest = largest = 0
+    todo, seen = [unpickler.load()], set()
+    while todo:
+        obj = todo.pop()
+        if id(obj) in seen:
+            continue
+        seen.add(id(obj))
+        if isinstance(obj, np.ndarray):
+            largest = max(largest, obj.nbytes)
+        elif isinstance(obj, (list, tuple)):
+            if isinstance(obj, list):
+                longest = max(longest, len(obj))
+            todo.extend(obj)
+        elif isinstance(obj, dict):
+            todo.extend(obj.values())
+        elif hasattr(obj, "__dict__"):
+            todo.extend(vars(obj).values())
+    return longest, largest
+
+
+def test_values_and_shared_objects_survive():
+    shared = list(range(1000))
+    obj = {"a": shared, "b": shared, "floats": [0.5 * i for i in range(300)], "short": [1, 2, 3],
+           "nested": [[i] * 3 for i in range(200)], "array": np.arange(100_000, dtype=float),
+           "small": np.ones(3), "items": _line(150), "none": None}
+    pieces = split_dumps(obj)
+    back = split_loads(pieces)
+    assert back["a"] == shared and back["a"] is back["b"]  # one list again, not two copies
+    assert back["floats"] == obj["floats"] and back["short"] == [1, 2, 3] and back["nested"] == obj["nested"]
+    assert np.array_equal(back["array"], obj["array"]) and np.array_equal(back["small"], obj["small"])
+    assert [repr(i) for i in back["items"]] == [repr(i) for i in obj["items"]]  # (NaN param4: by repr)
+    assert back["none"] is None
+    # 1000 / 64 pieces for the shared list (once), 300 / 64, 200 / 64, 150 / 64, the array, the root
+    assert len(pieces) == 16 + 5 + 4 + 3 + 1 + 1
+
+
+def test_no_piece_holds_a_long_list_or_a_large_array():
+    obj = {"items": _line(500), "xs": [float(i) for i in range(5000)], "big": np.zeros(200_000)}
+    for piece in split_dumps(obj):
+        longest, largest = _longest_list_and_largest_array(piece)
+        assert longest <= PIECE_ITEMS
+        assert largest <= max(PIECE_BYTES, 200_000 * 8)  # the big array is a piece of its own...
+    pieces = split_dumps(obj)
+    assert _longest_list_and_largest_array(pieces[-1])[1] <= PIECE_BYTES  # ... not in the root's
+
+
+def test_a_mission_reference_loads_as_built():
+    ref = build_reference(_line(300), HOME, load_airframe())
+    back = split_loads(split_dumps(ref))
+    for t in np.linspace(ref.t0, ref.t_end + 30.0, 40):  # (past the end: the terminal loiter)
+        a, b = ref.sigma(float(t)), back.sigma(float(t))
+        assert np.array_equal(a.p, b.p) and np.array_equal(a.psi, b.psi)
+    assert [repr(i) for i in back.items] == [repr(i) for i in ref.items]
+
+
+def test_a_mission_item_pickles_as_its_fields():
+    item = MissionItem(seq=7, frame=6, command=MAV_CMD_NAV_WAYPOINT, param1=2.0, param4=math.nan, x=1, y=-2,
+                       z=30.5)
+    back = pickle.loads(pickle.dumps(item))
+    assert repr(back) == repr(item) and type(back) is MissionItem
+    plain = MissionItem(seq=1, frame=6, command=MAV_CMD_NAV_WAYPOINT, x=5, y=6, z=7.0)
+    again = pickle.loads(pickle.dumps(plain))
+    assert again == plain and hash(again) == hash(plain)

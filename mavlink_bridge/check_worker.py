@@ -7,18 +7,21 @@ of a large process, a stall the loop must not take in flight). The worker has th
 same navigator (airframe, home, laws) as at the fork; each check goes to it pickled
 (``MissionCheck``: the items, the start state, the parameters it needs), ``Navigator.run_check``
 runs there, and its results come back (the reference, the join, the error, the log's path line, the
-wall time). The loop polls the pipe from its tick, never blocks on it.
+wall time). The loop polls for them from its tick, never blocks on them.
 
-A result is read and unpickled on a thread of the controller, not on the loop, and in pieces: a
-1,000-item result is about 3.7 MB pickled, and one C ``pickle.loads`` of it holds the GIL for 6-34 ms
-(quiet machine to load 8), beyond a control period; the pure-Python unpickler (which lets the loop
-take the GIL back) took 135-165 ms of the loop's CPU share for it, and the real-time loop missed
-ticks all along (tests/test_upload_realtime.py). So the worker pickles a result split (``split_dumps``):
-every list longer than ``PIECE_ITEMS`` goes in pieces of that many items and every large numpy array
-in a piece of its own, each its own pickle, and
-the reader thread loads the pieces one by one with C ``pickle.loads`` (``split_loads``), each well
-under a millisecond, so the loop waits at most that long for the GIL. The reader waits on the pipe
-without the GIL; the loop's ``poll`` only takes finished results from a queue.
+Both ways go in pieces, on threads of the controller, never on the loop. A 1,000-item result is
+about 3.7 MB pickled, and one C ``pickle.loads`` of it holds the GIL for 6-34 ms (quiet machine to
+load 8), beyond a control period; the pure-Python unpickler (which lets the loop take the GIL back)
+took 135-165 ms of the loop's CPU share for it, and the real-time loop missed ticks all along
+(tests/test_upload_realtime.py); pickling a 1,000-item check on the loop took 3.5 ms. So both are
+pickled split (``split_dumps``): every list longer than ``PIECE_ITEMS`` goes in pieces of that many
+items and every large numpy array in a piece of its own, each its own pickle, loaded one by one with
+C ``pickle.loads`` (``split_loads``; the largest piece of a 1,000-item result 1.5 ms, most a few µs).
+A sender thread pickles and sends each check, a reader thread reads and loads each result, and both
+yield the GIL after every piece (``yield_gil``), so the loop waits at most about a piece for it. They
+wait on the pipe without the GIL; the loop's ``submit`` only queues a check and its ``poll`` only
+takes finished results (or a check's failure to be sent) from a queue.
+
 The worker runs at nice +10: with the machine's cores busy, a build competes with the loop for CPU,
 and the loop's answers matter more than the build's speed (real time adapts its lead to the
 measured build time; lockstep holds the plant meanwhile).
@@ -38,6 +41,7 @@ import os
 import pickle
 import queue
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -65,9 +69,10 @@ class _SplitPickler(pickle.Pickler):
     own appended to ``pieces`` before the pickles that refer to them (so they load in order); an object
     met twice is one piece (``known``: one object again)."""
 
-    def __init__(self, file: io.BytesIO, root: object, pieces: list[bytes], memo: dict[int, Any]) -> None:
+    def __init__(self, file: io.BytesIO, root: object, pieces: list[bytes], memo: dict[int, Any],
+                 pause: Callable[[], None] | None) -> None:
         super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
-        self.root, self.pieces, self.known = root, pieces, memo
+        self.root, self.pieces, self.known, self.pause = root, pieces, memo, pause
 
     def persistent_id(self, obj: Any) -> Any:
         if obj is self.root:
@@ -76,34 +81,44 @@ class _SplitPickler(pickle.Pickler):
         if kind is list and len(obj) > PIECE_ITEMS:
             known = self.known.get(id(obj))
             if known is None:
-                ids = tuple(_split(obj[i:i + PIECE_ITEMS], self.pieces, self.known)
+                ids = tuple(_split(obj[i:i + PIECE_ITEMS], self.pieces, self.known, self.pause)
                             for i in range(0, len(obj), PIECE_ITEMS))
                 known = self.known[id(obj)] = (obj, ("list", ids))  # (obj kept: its id stays its own)
             return known[1]
         if kind is np.ndarray and obj.nbytes > PIECE_BYTES:
             known = self.known.get(id(obj))
             if known is None:
-                known = self.known[id(obj)] = (obj, ("array", (_split(obj, self.pieces, self.known),)))
+                piece = _split(obj, self.pieces, self.known, self.pause)
+                known = self.known[id(obj)] = (obj, ("array", (piece,)))
             return known[1]
         return None
 
 
-def _split(obj: Any, pieces: list[bytes], memo: dict[int, Any]) -> int:
+def _split(obj: Any, pieces: list[bytes], memo: dict[int, Any], pause: Callable[[], None] | None) -> int:
     buf = io.BytesIO()
-    _SplitPickler(buf, obj, pieces, memo).dump(obj)
+    _SplitPickler(buf, obj, pieces, memo, pause).dump(obj)
     pieces.append(buf.getvalue())
+    if pause is not None:
+        pause()
     return len(pieces) - 1
 
 
-def split_dumps(obj: Any) -> list[bytes]:
-    """``obj`` pickled in pieces (module docstring); the last piece is ``obj``'s own."""
+def split_dumps(obj: Any, pause: Callable[[], None] | None = None) -> list[bytes]:
+    """``obj`` pickled in pieces (module docstring); the last piece is ``obj``'s own. ``pause`` is
+    called after each piece (``yield_gil`` on a thread beside the loop)."""
     pieces: list[bytes] = []
-    _split(obj, pieces, {})
+    _split(obj, pieces, {}, pause)
     return pieces
 
 
-def split_loads(pieces: list[bytes]) -> Any:
-    """The object of ``split_dumps``'s pieces, loaded one piece per C ``pickle.loads``."""
+def yield_gil() -> None:
+    """Let a thread waiting for the GIL (the loop) take it now, not after the switch interval (5 ms)."""
+    time.sleep(0)
+
+
+def split_loads(pieces: list[bytes], pause: Callable[[], None] | None = None) -> Any:
+    """The object of ``split_dumps``'s pieces, loaded one piece per C ``pickle.loads`` (``pause``
+    called after each)."""
     objs: list[Any] = []
     lists: dict[tuple, list] = {}
 
@@ -122,6 +137,8 @@ def split_loads(pieces: list[bytes]) -> Any:
         unpickler = pickle.Unpickler(io.BytesIO(piece))
         unpickler.persistent_load = load  # type: ignore[assignment]
         objs.append(unpickler.load())
+        if pause is not None:
+            pause()
     return objs[-1]
 
 
@@ -135,7 +152,7 @@ def _serve(run_check: Callable[[Any], None], conn: Any) -> None:
     os.closerange(keep + 1, os.sysconf("SC_OPEN_MAX"))
     while True:
         try:
-            key, check = conn.recv()
+            key, check = split_loads([conn.recv_bytes() for _ in range(conn.recv())])
         except (EOFError, OSError):
             os._exit(0)
         run_check(check)
@@ -160,7 +177,7 @@ def _read(conn: Any, results: queue.SimpleQueue) -> None:
             return  # (the worker is gone: poll fails its checks)
         gc.disable()  # no collection inside the loading (it would hold the GIL over all its objects)
         try:
-            results.put(split_loads(pieces))
+            results.put(split_loads(pieces, yield_gil))
         except Exception as exc:  # noqa: BLE001 - a result that does not unpickle: the checks fail in poll
             results.put((None, f"a check result did not unpickle: {type(exc).__name__}: {exc}"))
         finally:
@@ -168,6 +185,33 @@ def _read(conn: Any, results: queue.SimpleQueue) -> None:
             # the full collections on the loop do not walk its tens of thousands of objects.
             gc.freeze()
             gc.enable()
+
+
+def _failed(check: Any, why: str) -> dict[str, Any]:
+    """The result fields of a check that never reached the worker (``poll`` fails it with them)."""
+    return {"ref": None, "join": None, "path_points": None, "targets": None,
+            "wall": getattr(check, "wall", 0.0), "error": MissionError(None, why, mavlink.MAV_MISSION_ERROR)}
+
+
+def _send(conn: Any, outbox: queue.SimpleQueue, results: queue.SimpleQueue) -> None:
+    """The sender thread: each check pickled in pieces and sent off the loop (a 1,000-item check
+    pickles in 3.5 ms, a missed tick in real time), the GIL yielded between pieces; None ends it."""
+    while True:
+        job = outbox.get()
+        if job is None:
+            return
+        key, check = job
+        try:
+            pieces = split_dumps((key, check), yield_gil)
+        except Exception as exc:  # noqa: BLE001 - e.g. a check that does not pickle: it fails, said
+            results.put((key, _failed(check, f"check not sent to its worker: {exc}")))
+            continue
+        try:
+            conn.send(len(pieces))
+            for piece in pieces:
+                conn.send_bytes(piece)
+        except OSError as exc:  # the worker is gone (poll also sees it)
+            results.put((key, _failed(check, f"check not sent to its worker: {exc}")))
 
 
 class CheckWorker:
@@ -191,6 +235,12 @@ class CheckWorker:
         self.reader = threading.Thread(target=_read, args=(self.conn, self.results), name="check-results",
                                        daemon=True)
         self.reader.start()
+        if getattr(self, "outbox", None) is not None:
+            self.outbox.put(None)  # (the sender of the worker that stopped)
+        self.outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.sender = threading.Thread(target=_send, args=(self.conn, self.outbox, self.results),
+                                       name="check-sender", daemon=True)
+        self.sender.start()
 
     def submit(self, check: Any) -> None:
         """Send ``check`` to the worker (``poll`` marks it done when its results are back)."""
@@ -199,14 +249,8 @@ class CheckWorker:
             self.restarts += 1
             self._start()
         self._key += 1
-        try:
-            self.conn.send((self._key, check))
-        except Exception as exc:  # noqa: BLE001 - e.g. a check that does not pickle: it fails, said
-            check.error = MissionError(None, f"check not sent to its worker: {exc}",
-                                       mavlink.MAV_MISSION_ERROR)
-            check.done = True  # (answered by the next tick, as any check: the upload is never left hanging)
-            return
         self.pending[self._key] = check
+        self.outbox.put((self._key, check))  # pickled and sent by the sender thread (a failure: a result)
 
     def poll(self) -> None:
         """On the loop: take every result that has come back (never blocks)."""
@@ -238,5 +282,7 @@ class CheckWorker:
         # read, which closing this end under the thread would not.
         self.proc.kill()
         self.proc.join(timeout=2.0)
+        self.outbox.put(None)
+        self.sender.join(timeout=1.0)
         self.reader.join(timeout=1.0)
         self.conn.close()

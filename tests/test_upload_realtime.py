@@ -66,9 +66,9 @@ def _longest_hold(rtt: np.ndarray) -> int:
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "issue 10 open: B is accepted (7 of 7 runs at load 1, 2026-12-17 night) and the check's results "
-    "load in pieces, but 6 of those 7 runs held 2-5 inputs in a row, around the check's submission "
-    "(pickled on the loop, 3.5 ms) and its acceptance (docs/performance.md): not yet reliable"))
+    "issue 10 open: B is accepted (11 of 11 runs at load 1, 2026-12-17 night) and the check is sent "
+    "and its result loaded off the loop, in pieces, but 3 of the last 4 runs still held 2-3 inputs in "
+    "a row, in stretches where every call of the loop ran slow (docs/performance.md): not yet reliable"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     launch = path_items(get_path("ascending-turn"), HOME, 4)
     write_waypoints(tmp_path / "launch.waypoints", Mission(HOME, launch))

@@ -97,6 +97,11 @@ class GroundStation:
         self._target_hb = -math.inf  # monotonic time of the autopilot's last HEARTBEAT
         self.tlog: SimTimeTlog | None = None
 
+    @property
+    def port(self) -> int:
+        """The UDP port this ground station listens on (udpin; the kernel's choice for port 0)."""
+        return int(self.conn.port.getsockname()[1])
+
     def open_tlog(self, path: str | os.PathLike[str]) -> None:
         """Record every frame this ground station sends and receives (``SimTimeTlog``)."""
         self.tlog = SimTimeTlog(path)

@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -225,7 +225,7 @@ def _record(keys: tuple[str, ...], values: tuple) -> bytes:
     return orjson.dumps(dict(zip(keys, values)))
 
 
-def _pose(stamp: dict[str, int], frame: str, p: tuple, q: tuple) -> dict[str, Any]:
+def _pose(stamp: dict[str, int], frame: str, p: Sequence[float], q: Sequence[float]) -> dict[str, Any]:
     """A foxglove.PoseInFrame of position ``p`` (x, y, z) and quaternion ``q`` (x, y, z, w)."""
     return {"timestamp": stamp, "frame_id": frame,
             "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]},

@@ -377,11 +377,7 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
     from tailsitter_sitl.mavlink_bridge.gcs import GcsError, GroundStation
 
     n_items = len(case.mission.items)
-    ports = free_udp_ports(3)
-    argvs = _argvs(case, settings, run_dir, ports)
-    res.facts["commands"] = [" ".join(["tailsitter", *argvs[k]]) for k in ("controller", "plant")]
     sup = Supervisor(run_dir, tail_lines=2)
-    started = time.monotonic()
     ready: list[float] = []  # when the controller's ready HEARTBEAT came (the flight's clock starts)
 
     def alive() -> None:
@@ -402,10 +398,17 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
         ready.append(time.monotonic())
         res.facts["start_s"] = round(ready[0] - started, 3)
 
+    # The ground station's port first, on a port of the kernel's choosing: a port picked free and
+    # bound afterwards can be held for a moment by a child another flight's thread is forking (it
+    # keeps the picking socket until its exec: "Address already in use", seen in regress --jobs 2).
     try:
-        gcs = GroundStation(f"udpin:127.0.0.1:{ports[1]}", alive=alive)
+        gcs = GroundStation("udpin:127.0.0.1:0", alive=alive)
     except OSError as exc:
-        raise FlightError(f"cannot listen on UDP 127.0.0.1:{ports[1]}: {exc}") from None
+        raise FlightError(f"cannot listen on UDP 127.0.0.1: {exc}") from None
+    hil, api = free_udp_ports(2)  # (bound by the controller's process, long after the pick)
+    argvs = _argvs(case, settings, run_dir, [hil, gcs.port, api])
+    res.facts["commands"] = [" ".join(["tailsitter", *argvs[k]]) for k in ("controller", "plant")]
+    started = time.monotonic()
     try:
         sup.start("controller", argvs["controller"])
         try:

@@ -213,3 +213,23 @@ def test_free_ports_differ_across_threads():
         t.join()
     flat = [p for ports in got for p in ports]
     assert len(flat) == 240 and len(set(flat)) == 240
+
+
+def test_ground_station_on_port_zero_listens_where_it_says():
+    """regress binds each flight's ground station first, on a port of the kernel's choosing, and tells
+    the controller that port (GroundStation.port): datagrams sent there reach it, and no other socket
+    can take the port while it is open."""
+    g = GroundStation("udpin:127.0.0.1:0")
+    try:
+        port = g.port
+        assert port > 0 and g.conn.port.getsockname() == ("127.0.0.1", port)
+        other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        with pytest.raises(OSError):
+            other.bind(("127.0.0.1", port))
+        mav = ml.MAVLink(None, 1, 1)
+        beat = mav.heartbeat_encode(ml.MAV_TYPE_FIXED_WING, ml.MAV_AUTOPILOT_GENERIC, 0, 0, ml.MAV_STATE_BOOT)
+        other.sendto(beat.pack(mav), ("127.0.0.1", port))
+        other.close()
+        assert g.recv("HEARTBEAT", 5.0) is not None
+    finally:
+        g.close()

@@ -9,9 +9,10 @@
 Nothing here opens a socket or encodes a frame: the fields are plain numbers, so both the plant
 process (``tailsitter/plant_process.py``) and the bridge (``mavlink_bridge/``) call these functions with
 pymavlink doing the framing. The two that run every control step, ``hil_fields`` and ``hil_to_state``,
-are compiled (``*_jit``, numba, the same operations as the Python they replaced: the same bits,
-tests/test_hil_wire.py). Quantisation is that of the wire's integer fields (degE7, mm, cm/s,
-mG) and float32 for the rest.
+are compiled (``*_jit``, numba, no fastmath: the bits their own source gives run as Python,
+tests/test_hil_wire.py; and those of the Python they replaced, on 100,000 random states:
+docs/performance.md). Quantisation is that of the wire's integer fields (degE7, mm, cm/s, mG) and
+float32 for the rest.
 """
 
 from __future__ import annotations

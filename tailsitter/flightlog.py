@@ -208,8 +208,9 @@ class _PathTrail:
 
 # ---- the per-step messages -------------------------------------------------------------------------
 # A control step writes 7-8 messages of fixed fields, each a dict of plain floats encoded by orjson
-# (``_dumps``): five times faster than json.dumps or %-templates of float reprs, and the log's writer
-# runs beside the lockstep loop on the same CPUs (docs/performance.md).
+# (``_json_object``, ``_dumps``): about five times faster than %-templates of float reprs (15.0 against
+# 3.1 µs for 13 floats, dict included), and the log's writer runs beside the lockstep loop on the same
+# CPUs (docs/performance.md).
 
 _STATE_KEYS = ("t",) + STATE_FIELDS
 _INPUT_KEYS = ("t",) + INPUT_FIELDS
@@ -220,7 +221,7 @@ REFERENCE_COLOR = (0.1, 0.8, 0.2, 1.0)  # green
 FLOWN_COLOR = (1.0, 0.3, 0.1, 1.0)  # orange
 
 
-def _record(keys: tuple[str, ...], values: tuple) -> bytes:
+def _json_object(keys: tuple[str, ...], values: tuple) -> bytes:
     """The JSON object of ``keys`` and ``values`` (a non-finite value is null)."""
     return orjson.dumps(dict(zip(keys, values)))
 
@@ -374,8 +375,8 @@ class _McapLog:
         ns = self.epoch_ns + int(round(t * 1e9))
         sec, nsec = divmod(ns, 10**9)
         add = self._add
-        add(TOPIC_STATE, ns, _record(_STATE_KEYS, (t, *xi)))
-        add(TOPIC_INPUT, ns, _record(_INPUT_KEYS, (t, *u)))
+        add(TOPIC_STATE, ns, _json_object(_STATE_KEYS, (t, *xi)))
+        add(TOPIC_INPUT, ns, _json_object(_INPUT_KEYS, (t, *u)))
         tr = self._trail
         sample = t - tr.last_sample >= self.trail_dt - 1e-9
         if sample or not self.vehicle.lean:
@@ -388,16 +389,16 @@ class _McapLog:
                                             "child_frame_id": BODY_FRAME, "translation": p, "rotation": r}))
         if xi_d is not None:
             ff = u_ff if u_ff is not None else _NAN4
-            add(TOPIC_REFERENCE, ns, _record(_REFERENCE_KEYS, (t, *xi_d, *ff)))
+            add(TOPIC_REFERENCE, ns, _json_object(_REFERENCE_KEYS, (t, *xi_d, *ff)))
             e = [a - b for a, b in zip(xi, xi_d)]
             e[3:6] = [wrap_angle(v) for v in e[3:6]]
             position = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
             attitude = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
-            add(TOPIC_ERROR, ns, _record(_ERROR_KEYS, (t, *e, position, attitude)))
+            add(TOPIC_ERROR, ns, _json_object(_ERROR_KEYS, (t, *e, position, attitude)))
             q_d = attitude_quaternion(xi_d[3], xi_d[4], xi_d[5])
             add(TOPIC_REF_POSE, ns, orjson.dumps(_pose({"sec": sec, "nsec": nsec}, WORLD_FRAME, xi_d, q_d)))
         if internals:
-            add(TOPIC_CONTROLLER, ns, _record(("t", *internals), (t, *internals.values())))
+            add(TOPIC_CONTROLLER, ns, _json_object(("t", *internals), (t, *internals.values())))
         # The flown path: one LINE_STRIP entity per flush interval (each starts where the last ended).
         if sample:
             tr.points.append((xi[0], xi[1], xi[2]))

@@ -108,3 +108,65 @@ def test_reference_setpoint_ned():
     assert (sp["x"], sp["y"], sp["z"]) == pytest.approx((-50.0, 0.0, 0.0))  # y = -R: 50 m south
     assert sp["vy"] == pytest.approx(50 * math.pi / 10)  # heading east
     assert sp["yaw"] == pytest.approx(math.pi / 2)  # psi = 0 (east) is MAVLink yaw 90 deg
+
+
+def _bits(values) -> list[str]:
+    """Every number of ``values`` (nested), floats by their exact hex (so -0.0 and 0.0 differ)."""
+    out: list[str] = []
+    for v in values:
+        if isinstance(v, (tuple, list)):
+            out += _bits(v)
+        elif isinstance(v, (float, np.floating)):
+            out.append(float(v).hex())
+        else:
+            out.append(str(int(v)))
+    return out
+
+
+def test_the_compiled_conversions_are_their_python_sources_bit_for_bit():
+    """The HIL link's conversions run compiled (numba, no fastmath); each gives the bits its own
+    source gives run as Python (``.py_func``, or the plain function numba compiled), on random states,
+    homes, forces and quaternions: the same IEEE operations in the same order."""
+    from tailsitter_sitl.sitl.kernels import specific_force
+    from tailsitter_sitl.vehicle import geodesy
+    from tailsitter_sitl.vehicle.kernels import airframe_params
+
+    rng = np.random.default_rng(11)
+    prm = airframe_params(AF)
+    for k in range(1500):
+        home = (float(rng.uniform(-80, 80)), float(rng.uniform(-179, 179)), float(rng.uniform(-100, 3000)))
+        xi = np.concatenate([rng.normal(0, 10 ** rng.uniform(-3, 4.5), 3), rng.uniform(-7, 7, 3),
+                             rng.normal(0, 30, 3), rng.normal(0, 3, 3)])
+        if k % 50 == 0:
+            xi[:3] = 0.0  # at home: the projection's special case
+        f = tuple(float(v) for v in rng.normal(0, 20, 3))
+        fields = wire.hil_fields_jit(xi, *home, *f, bool(k % 7))
+        assert _bits(fields) == _bits(wire.hil_fields_jit.py_func(xi, *home, *f, bool(k % 7)))
+        h = wire.HilState(0, *fields)
+        args = (*h.attitude_quaternion, h.lat, h.lon, h.alt, h.vx, h.vy, h.vz, h.rollspeed, h.pitchspeed,
+                h.yawspeed, *home, float(rng.uniform(-20, 20)))
+        args = tuple(float(a) for a in args)
+        assert wire.hil_to_state_jit(*args).tobytes() == wire.hil_to_state_jit.py_func(*args).tobytes()
+        n, e, d = (float(v) for v in xi[:3])
+        geo = geodesy.ned_to_geodetic_at(n, e, d, *home)
+        assert _bits(wire.ned_to_geodetic_jit(n, e, d, *home)) == _bits(geo)
+        lat, lon, alt = geo
+        back = geodesy.geodetic_to_ned_at(lat, lon, alt, *home)
+        assert _bits(wire.geodetic_to_ned_jit(lat, lon, alt, *home)) == _bits(back)
+        psi, phi, theta = (float(v) for v in xi[3:6])
+        rows = frames.rotation_rows(psi, phi, theta)
+        assert _bits(frames.rotation_rows_jit(psi, phi, theta)) == _bits(rows)
+        nested = ((rows[3], -rows[4], -rows[5]), (rows[0], -rows[1], -rows[2]), (-rows[6], rows[7], rows[8]))
+        quat = frames.rotation_to_quaternion(nested)
+        assert _bits(frames.rotation_to_quaternion_jit(nested)) == _bits(quat)
+        assert _bits(frames.ned_frd_quaternion_jit(psi, phi, theta)) == _bits(
+            frames.ned_frd_quaternion_jit.py_func(psi, phi, theta))
+        q = tuple(float(v) for v in rng.normal(size=4))
+        hint = float(rng.uniform(-20, 20))
+        assert _bits(frames.paper_angles_jit(*q, hint)) == _bits(frames.paper_angles_jit.py_func(*q, hint))
+        a = q[0] * 9.0
+        assert _bits([frames.unwrap_angle_jit(a, hint)]) == _bits([frames.unwrap_angle(a, hint)])
+        u = rng.uniform(-5, 20, 4)
+        x = np.concatenate([xi[:3], rng.uniform(-1.4, 1.4, 3), xi[6:]])
+        got = specific_force(x, u, prm, AF.g, np.empty(12))
+        assert _bits(got) == _bits(specific_force.py_func(x, u, prm, AF.g, np.empty(12)))

@@ -98,7 +98,7 @@ def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
         # kilometre or more down the line was refused as infeasible (a propeller beyond 40 N) in
         # every run where B's upload was quick. So B is uploaded once A's item 10 is reached (with
         # item 2, B was refused at its first leg, T1 = 40.3 N at t = 30.5 s, in 7 of 10 runs once the
-        # checks got faster; with item 10 accepted in 7 of 7: docs/performance.md).
+        # checks got faster; with item 10 accepted in the 11 runs since: docs/performance.md).
         assert gcs.recv("MISSION_ITEM_REACHED", 60.0, cond=lambda m: m.seq >= 10), gcs.statustexts[-3:]
         # From A's item 149 on, along its line: in real time B replaces A at a t0 ahead of the
         # upload by the expected build time (1.5 x the time per item measured on A's check, times

@@ -9,8 +9,9 @@
 
 ``rotation_rows`` is plain Python; ``rotation_rows_jit`` is the same source compiled by numba for
 the kernels (same IEEE operations in the same order, so the same bits); so are
-``rotation_to_quaternion_jit`` and ``unwrap_angle_jit``. ``ned_frd_quaternion`` and ``paper_angles``
-(the HIL link's, every step) are compiled (``*_jit``), their Python functions call them.
+``rotation_to_quaternion_jit`` and ``unwrap_angle_jit``. The HIL link's, every step, are compiled
+only: ``ned_frd_quaternion_jit`` (``ned_frd_quaternion`` calls it) and ``paper_angles_jit``
+(``mavlink_bridge.wire.hil_to_state``); tests/test_hil_wire.py checks them against their sources.
 """
 
 from __future__ import annotations
@@ -122,7 +123,12 @@ def ned_frd_quaternion(psi: float, phi: float, theta: float) -> tuple[float, flo
 
 @njit(cache=True)
 def paper_angles_jit(w: float, x: float, y: float, z: float, psi_hint: float) -> tuple[float, float, float]:
-    """``paper_angles`` of the quaternion (w, x, y, z), compiled: NaNs when it has no length."""
+    """(psi, phi, theta) of a MAVLink (FRD -> NED) quaternion (w, x, y, z), normalised first (NaNs when it
+    has no length); psi on the branch nearest ``psi_hint``.
+
+    From the entries of r = P_ENU_NED R(q) D_FLU_FRD (body FLU -> world ENU) that the angles need,
+    in closed form (R as ``quaternion_to_rotation``): r[2, 1] = R[2, 1], r[0, 1] = -R[1, 1],
+    r[1, 1] = -R[0, 1], r[2, 0] = -R[2, 0], r[2, 2] = R[2, 2]. The HIL decode runs it every step."""
     n = sqrt(w * w + x * x + y * y + z * z)
     if not n > 0.0:
         return np.nan, np.nan, np.nan
@@ -131,20 +137,6 @@ def paper_angles_jit(w: float, x: float, y: float, z: float, psi_hint: float) ->
     psi = atan2(1 - 2 * (x * x + z * z), -(2 * (x * y - w * z)))
     theta = atan2(2 * (x * z - w * y), 1 - 2 * (x * x + y * y))
     return unwrap_angle_jit(psi, psi_hint), phi, theta
-
-
-def paper_angles(q: tuple[float, float, float, float] | np.ndarray, psi_hint: float = 0.0) -> np.ndarray:
-    """(psi, phi, theta) of a MAVLink (FRD -> NED) quaternion; psi on the branch nearest ``psi_hint``.
-
-    From the entries of r = P_ENU_NED R(q) D_FLU_FRD (body FLU -> world ENU) that the angles need,
-    in closed form (R as ``quaternion_to_rotation``, q normalised as ``unit_quaternion``): r[2, 1] =
-    R[2, 1], r[0, 1] = -R[1, 1], r[1, 1] = -R[0, 1], r[2, 0] = -R[2, 0], r[2, 2] = R[2, 2]. The HIL
-    decode runs it every step, compiled (``paper_angles_jit``)."""
-    w, x, y, z = (float(c) for c in q)
-    angles = paper_angles_jit(w, x, y, z, float(psi_hint))
-    if angles[0] != angles[0]:
-        unit_quaternion(q)  # its ValueError for a quaternion without length (zero, NaN)
-    return np.array(angles)
 
 
 def mavlink_euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:

@@ -14,8 +14,9 @@ about 3.7 MB pickled, and one C ``pickle.loads`` of it holds the GIL for 6-34 ms
 load 8), beyond a control period; the pure-Python unpickler (which lets the loop take the GIL back)
 took 135-165 ms of the loop's CPU share for it, and the real-time loop missed ticks all along
 (tests/test_upload_realtime.py); pickling a 1,000-item check on the loop took 3.5 ms. So both are
-pickled split (``split_dumps``): every list longer than ``PIECE_ITEMS`` goes in pieces of that many
-items and every large numpy array in a piece of its own, each its own pickle, loaded one by one with
+pickled split (``split_dumps``): every list or tuple longer than ``PIECE_ITEMS`` goes in pieces of
+that many items (a check's 1,000 items, a tuple, pickled whole held the GIL for 12.7 ms) and every
+large numpy array in a piece of its own, each its own pickle, loaded one by one with
 C ``pickle.loads`` (``split_loads``; the largest piece of a 1,000-item result 1.5 ms, most a few µs).
 A sender thread pickles and sends each check, a reader thread reads and loads each result, and both
 yield the GIL after every piece (``yield_gil``), so the loop waits at most about a piece for it. They
@@ -64,7 +65,7 @@ def _portable_error(exc: Exception | None) -> Exception | None:
 
 
 class _SplitPickler(pickle.Pickler):
-    """Pickles ``root`` with every list longer than PIECE_ITEMS (but ``root`` itself) as pieces of
+    """Pickles ``root`` with every list or tuple longer than PIECE_ITEMS (but ``root`` itself) as pieces of
     PIECE_ITEMS items and every numpy array larger than PIECE_BYTES as a piece, each a pickle of its
     own appended to ``pieces`` before the pickles that refer to them (so they load in order); an object
     met twice is one piece (``known``: one object again)."""
@@ -78,12 +79,12 @@ class _SplitPickler(pickle.Pickler):
         if obj is self.root:
             return None
         kind = type(obj)
-        if kind is list and len(obj) > PIECE_ITEMS:
+        if (kind is list or kind is tuple) and len(obj) > PIECE_ITEMS:
             known = self.known.get(id(obj))
             if known is None:
-                ids = tuple(_split(obj[i:i + PIECE_ITEMS], self.pieces, self.known, self.pause)
+                ids = tuple(_split(list(obj[i:i + PIECE_ITEMS]), self.pieces, self.known, self.pause)
                             for i in range(0, len(obj), PIECE_ITEMS))
-                known = self.known[id(obj)] = (obj, ("list", ids))  # (obj kept: its id stays its own)
+                known = self.known[id(obj)] = (obj, (kind.__name__, ids))  # (obj kept: its id stays its own)
             return known[1]
         if kind is np.ndarray and obj.nbytes > PIECE_BYTES:
             known = self.known.get(id(obj))
@@ -120,17 +121,18 @@ def split_loads(pieces: list[bytes], pause: Callable[[], None] | None = None) ->
     """The object of ``split_dumps``'s pieces, loaded one piece per C ``pickle.loads`` (``pause``
     called after each)."""
     objs: list[Any] = []
-    lists: dict[tuple, list] = {}
+    wholes: dict[tuple, list | tuple] = {}
 
     def load(pid: Any) -> Any:
         kind, ids = pid
         if kind == "array":
             return objs[ids[0]]
-        if kind != "list":
+        if kind not in ("list", "tuple"):
             raise pickle.UnpicklingError(f"unknown piece reference {kind!r}")
-        whole = lists.get(ids)
+        whole = wholes.get((kind, ids))
         if whole is None:
-            whole = lists[ids] = [x for i in ids for x in objs[i]]
+            items = [x for i in ids for x in objs[i]]
+            whole = wholes[(kind, ids)] = items if kind == "list" else tuple(items)
         return whole
 
     for piece in pieces:

@@ -42,8 +42,7 @@ def _longest_list_and_largest_array(piece: bytes) -> tuple[int, int]:
         if isinstance(obj, np.ndarray):
             largest = max(largest, obj.nbytes)
         elif isinstance(obj, (list, tuple)):
-            if isinstance(obj, list):
-                longest = max(longest, len(obj))
+            longest = max(longest, len(obj))
             todo.extend(obj)
         elif isinstance(obj, dict):
             todo.extend(obj.values())
@@ -56,20 +55,25 @@ def test_values_and_shared_objects_survive():
     shared = list(range(1000))
     obj = {"a": shared, "b": shared, "floats": [0.5 * i for i in range(300)], "short": [1, 2, 3],
            "nested": [[i] * 3 for i in range(200)], "array": np.arange(100_000, dtype=float),
-           "small": np.ones(3), "items": _line(150), "none": None}
+           "small": np.ones(3), "items": _line(150), "none": None,
+           "tuple": tuple(_line(100)), "pair": (1.0, 2.0)}
     pieces = split_dumps(obj)
     back = split_loads(pieces)
     assert back["a"] == shared and back["a"] is back["b"]  # one list again, not two copies
     assert back["floats"] == obj["floats"] and back["short"] == [1, 2, 3] and back["nested"] == obj["nested"]
     assert np.array_equal(back["array"], obj["array"]) and np.array_equal(back["small"], obj["small"])
     assert [repr(i) for i in back["items"]] == [repr(i) for i in obj["items"]]  # (NaN param4: by repr)
-    assert back["none"] is None
-    # 1000 / 64 pieces for the shared list (once), 300 / 64, 200 / 64, 150 / 64, the array, the root
-    assert len(pieces) == 16 + 5 + 4 + 3 + 1 + 1
+    assert back["none"] is None and back["pair"] == (1.0, 2.0)
+    assert type(back["tuple"]) is tuple
+    assert [repr(i) for i in back["tuple"]] == [repr(i) for i in obj["tuple"]]
+    # 1000 / 64 pieces for the shared list (once), 300 / 64, 200 / 64, 150 / 64, 100 / 64 (the
+    # tuple), the array, the root
+    assert len(pieces) == 16 + 5 + 4 + 3 + 2 + 1 + 1
 
 
 def test_no_piece_holds_a_long_list_or_a_large_array():
-    obj = {"items": _line(500), "xs": [float(i) for i in range(5000)], "big": np.zeros(200_000)}
+    obj = {"items": _line(500), "checked": tuple(_line(1000)), "xs": [float(i) for i in range(5000)],
+           "big": np.zeros(200_000)}
     for piece in split_dumps(obj):
         longest, largest = _longest_list_and_largest_array(piece)
         assert longest <= PIECE_ITEMS

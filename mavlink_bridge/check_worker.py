@@ -23,9 +23,16 @@ yield the GIL after every piece (``yield_gil``), so the loop waits at most about
 wait on the pipe without the GIL; the loop's ``submit`` only queues a check and its ``poll`` only
 takes finished results (or a check's failure to be sent) from a queue.
 
-The worker runs at nice +10: with the machine's cores busy, a build competes with the loop for CPU,
-and the loop's answers matter more than the build's speed (real time adapts its lead to the
-measured build time; lockstep holds the plant meanwhile).
+The worker and the two threads run at idle priority (``mavlink_bridge.priority``: SCHED_IDLE, CPU
+time the loop and the plant do not want), the worker's nice set to +10 for when it is raised. At nice
++10 alone, a 1,000-item build on one core of two still delayed the loop's answers: in 3 alternating
+pairs of real-time upload runs, 4, 2 and 1 held inputs from the upload on at nice +10, 1, 0 and 0
+at idle priority (docs/performance.md). The loop's answers matter more than the build's speed (real
+time adapts its lead to the measured build time; lockstep holds the plant meanwhile), but a build
+must not starve on a busy machine: while a check is pending, ``poll`` samples the worker's CPU time
+every STARVE_WINDOW_S, and when it got less than STARVED_SHARE of a core the worker (at nice +10)
+and the threads go back to normal priority until no check is pending. Where Linux would not allow
+that raise (``priority.may_leave_idle``), they stay at normal priority, the worker at nice +10.
 
 The worker closes every file descriptor it inherited but its pipe (the UDP sockets, the flight
 log's pipes), so it can neither read a datagram nor keep a port or the log writer open, and it
@@ -49,9 +56,12 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from tailsitter_sitl.mavlink_bridge.priority import cpu_seconds, idle_thread, may_leave_idle, set_idle
 from tailsitter_sitl.missions.items import MissionError
 
-WORKER_NICE = 10  # the worker's nice increment (CFS weight about a tenth of the loop's)
+WORKER_NICE = 10  # the worker's nice increment at normal priority (CFS weight about a tenth of the loop's)
+STARVE_WINDOW_S = 0.25  # s of wall time between two samples of the worker's CPU time, a check pending
+STARVED_SHARE = 0.25  # of a core: a worker that got less in a window is starved (raised to normal)
 PIECE_ITEMS = 64  # list items per piece of a split result (64 mission items load in about 0.3 ms)
 PIECE_BYTES = 1 << 18  # a numpy array larger than this is a piece of its own (0.25 MB: a copy, ~0.05 ms)
 RESULT_FIELDS = ("ref", "join", "error", "path_points", "wall", "targets")
@@ -144,11 +154,13 @@ def split_loads(pieces: list[bytes], pause: Callable[[], None] | None = None) ->
     return objs[-1]
 
 
-def _serve(run_check: Callable[[Any], None], conn: Any) -> None:
+def _serve(run_check: Callable[[Any], None], conn: Any, idle: bool) -> None:
     try:  # below the loop's priority: on a busy machine the real-time loop gets the CPU first
         os.nice(WORKER_NICE)
     except OSError:
         pass
+    if idle:
+        set_idle(0, True)
     keep = conn.fileno()
     os.closerange(3, keep)
     os.closerange(keep + 1, os.sysconf("SC_OPEN_MAX"))
@@ -170,8 +182,10 @@ def _serve(run_check: Callable[[Any], None], conn: Any) -> None:
             conn.send_bytes(piece)
 
 
-def _read(conn: Any, results: queue.SimpleQueue) -> None:
+def _read(conn: Any, results: queue.SimpleQueue, idle: bool) -> None:
     """The reader thread: each result read and loaded off the loop, in pieces (module docstring)."""
+    if idle:
+        idle_thread()
     while True:
         try:
             pieces = [conn.recv_bytes() for _ in range(conn.recv())]
@@ -195,9 +209,11 @@ def _failed(check: Any, why: str) -> dict[str, Any]:
             "wall": getattr(check, "wall", 0.0), "error": MissionError(None, why, mavlink.MAV_MISSION_ERROR)}
 
 
-def _send(conn: Any, outbox: queue.SimpleQueue, results: queue.SimpleQueue) -> None:
+def _send(conn: Any, outbox: queue.SimpleQueue, results: queue.SimpleQueue, idle: bool) -> None:
     """The sender thread: each check pickled in pieces and sent off the loop (a 1,000-item check
     pickles in 3.5 ms, a missed tick in real time), the GIL yielded between pieces; None ends it."""
+    if idle:
+        idle_thread()
     while True:
         job = outbox.get()
         if job is None:
@@ -224,23 +240,27 @@ class CheckWorker:
         self.pending: dict[int, Any] = {}
         self._key = 0
         self.restarts = 0
+        self.idle = may_leave_idle()  # idle priority only where a starved worker can be raised again
+        self.raised = 0  # times the worker was starved and raised to normal priority
         self._start()
 
     def _start(self) -> None:
+        self._raised = False
+        self._sample: tuple[float, float | None] | None = None  # (wall, the worker's CPU time)
         ctx = multiprocessing.get_context("fork")
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_serve, args=(self.run_check, child), name="mission-check",
-                                daemon=True)
+        self.proc = ctx.Process(target=_serve, args=(self.run_check, child, self.idle),
+                                name="mission-check", daemon=True)
         self.proc.start()
         child.close()
         self.results: queue.SimpleQueue = queue.SimpleQueue()
-        self.reader = threading.Thread(target=_read, args=(self.conn, self.results), name="check-results",
-                                       daemon=True)
+        self.reader = threading.Thread(target=_read, args=(self.conn, self.results, self.idle),
+                                       name="check-results", daemon=True)
         self.reader.start()
         if getattr(self, "outbox", None) is not None:
             self.outbox.put(None)  # (the sender of the worker that stopped)
         self.outbox: queue.SimpleQueue = queue.SimpleQueue()
-        self.sender = threading.Thread(target=_send, args=(self.conn, self.outbox, self.results),
+        self.sender = threading.Thread(target=_send, args=(self.conn, self.outbox, self.results, self.idle),
                                        name="check-sender", daemon=True)
         self.sender.start()
 
@@ -271,6 +291,36 @@ class CheckWorker:
                 check.done = True
         if self.pending and not self.proc.is_alive():
             self._fail_pending(f"the check worker exited (code {self.proc.exitcode})")
+        if self.idle:
+            self._pace(time.monotonic())
+
+    def _pace(self, now: float) -> None:
+        """While a check is pending, every STARVE_WINDOW_S: a worker that got less than
+        STARVED_SHARE of a core is starved, and it and the threads go to normal priority; back to
+        idle once no check is pending (module docstring)."""
+        if not self.pending:
+            self._sample = None
+            if self._raised:
+                self._set_raised(False)
+            return
+        if self._sample is None:
+            self._sample = (now, cpu_seconds(self.proc.pid))
+            return
+        wall, cpu = self._sample
+        if now - wall < STARVE_WINDOW_S:
+            return
+        cpu_now = cpu_seconds(self.proc.pid)
+        self._sample = (now, cpu_now)
+        got = None if cpu is None or cpu_now is None else cpu_now - cpu
+        if not self._raised and got is not None and got < STARVED_SHARE * (now - wall):
+            self._set_raised(True)
+            self.raised += 1
+
+    def _set_raised(self, raised: bool) -> None:
+        self._raised = raised
+        for tid in (self.proc.pid, self.reader.native_id, self.sender.native_id):
+            if tid is not None:
+                set_idle(tid, not raised)
 
     def _fail_pending(self, why: str) -> None:
         for check in self.pending.values():

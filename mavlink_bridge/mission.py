@@ -218,6 +218,11 @@ class MissionService:
         self._submit(PendingCheck(link, up.sysid, up.compid, self.ap.navigator.prepare_check(items)))
 
     # -- the check, off the loop ------------------------------------------------------------------
+    def worker_stats(self) -> dict | None:
+        """The check worker's priority and restarts (the controller's stats), None before it runs."""
+        w = self.worker
+        return None if w is None else {"idle": w.idle, "raised": w.raised, "restarts": w.restarts}
+
     def start_worker(self) -> None:
         """Fork the check's worker process now (the node calls it before its loop: a fork copies the
         page tables of this large process, a stall that must not happen in flight)."""

@@ -257,6 +257,7 @@ class Autopilot:
             "gcs_foreign": sum(link.foreign for link in self.gcs_links),
             "gcs_signing_rejects": sum(link.signing_rejects for link in self.gcs_links),
             "mission": dict(self.mission.stats, items=len(self.mission.items)),
+            "check_worker": self.mission.worker_stats(),
             "controller": nav.controller_name,
             "released": f is not None,
             "flight_t": f.t if f else None,

@@ -60,6 +60,7 @@ from tailsitter_sitl.log_schemas import (  # noqa: F401 - re-exported: the log's
     TOPIC_TF,
     WORLD_FRAME,
 )
+from tailsitter_sitl.mavlink_bridge.priority import may_leave_idle, set_idle
 from tailsitter_sitl.vehicle.frames import enu_flu_quaternion, wrap_angle
 from tailsitter_sitl.vehicle.geodesy import Home, ned_to_geodetic
 from tailsitter_sitl.vehicle_model import vehicle_entity
@@ -493,8 +494,8 @@ class _WriterProcess:
         self._pending = bytearray()
         self.flushed_until = log.flushed_until
         self.failed = False
-        self._may_idle = _may_leave_idle()  # idle priority only where it can be undone
-        self.idle = self._may_idle and _set_idle(pid, True)
+        self._may_idle = may_leave_idle()  # idle priority only where it can be undone
+        self.idle = self._may_idle and set_idle(pid, True)
         self._first_t: float | None = None  # the simulated time of the first batch paced
 
     def pace(self, t: float) -> None:
@@ -505,9 +506,9 @@ class _WriterProcess:
             done = self._first_t = t if self._first_t is None else self._first_t
         lag = t - done
         if self.idle and lag > WRITER_LAG_S:
-            self.idle = not _set_idle(self.pid, False)
+            self.idle = not set_idle(self.pid, False)
         elif not self.idle and self._may_idle and lag <= WRITER_CATCH_UP_S:
-            self.idle = _set_idle(self.pid, True)
+            self.idle = set_idle(self.pid, True)
 
     def send(self, records: list) -> None:
         blob = pickle.dumps(records, protocol=pickle.HIGHEST_PROTOCOL)
@@ -545,7 +546,7 @@ class _WriterProcess:
     def finish(self) -> int:
         """Send the rest and the close, wait for the writer (at normal priority); its exit status."""
         if self.idle:
-            self.idle = not _set_idle(self.pid, False)
+            self.idle = not set_idle(self.pid, False)
         os.set_blocking(self._data, True)
         self.send([("c",)])
         os.close(self._data)
@@ -553,42 +554,6 @@ class _WriterProcess:
         self.poll()
         os.close(self._ack)
         return os.waitstatus_to_exitcode(status)
-
-
-def _may_leave_idle() -> bool:
-    """Whether this process may put a process back from SCHED_IDLE to normal priority: Linux allows
-    it with CAP_SYS_NICE or an RLIMIT_NICE that allows nice 0 (>= 20), and refuses it otherwise (a
-    user's default: RLIMIT_NICE 0). Only then does the writer run at idle priority: one that could
-    not be raised again would starve on a busy machine."""
-    try:
-        import resource
-
-        cur = resource.getrlimit(resource.RLIMIT_NICE)[0]
-        if cur == resource.RLIM_INFINITY or cur >= 20:
-            return True
-    except (ImportError, AttributeError, OSError, ValueError):
-        pass
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("CapEff:"):
-                    return bool(int(line.split()[1], 16) >> 23 & 1)  # CAP_SYS_NICE
-    except (OSError, ValueError, IndexError):
-        pass
-    return False
-
-
-def _set_idle(pid: int, idle: bool) -> bool:
-    """Put process ``pid`` at idle priority (SCHED_IDLE) or back to normal (SCHED_OTHER); whether
-    it was done (False where the system has no such policy, or refuses)."""
-    policy = getattr(os, "SCHED_IDLE" if idle else "SCHED_OTHER", None)
-    if policy is None or not hasattr(os, "sched_setscheduler"):
-        return False
-    try:
-        os.sched_setscheduler(pid, policy, os.sched_param(0))
-    except OSError:
-        return False
-    return True
 
 
 def _read_exact(fd: int, n: int) -> bytes | None:
@@ -622,7 +587,7 @@ def _writer_main(log: _McapLog, data: int, ack: int) -> None:
         head = _read_exact(data, 4)
         blob = None if head is None else _read_exact(data, struct.unpack("<I", head)[0])
         if blob is None:  # the flying process died: close the file with what it sent
-            _set_idle(0, False)  # (nobody is left to raise it; allowed wherever it was lowered)
+            set_idle(0, False)  # (nobody is left to raise it; allowed wherever it was lowered)
             print(f"tailsitter: log {log.path}: the flying process is gone; closing the log at "
                   f"t = {log.flushed_until}", file=sys.stderr, flush=True)
             log.close()

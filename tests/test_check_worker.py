@@ -5,11 +5,24 @@ reader thread holds the GIL for long."""
 
 import io
 import math
+import os
 import pickle
+import subprocess
+import sys
+import time
 
 import numpy as np
+import pytest
 
-from tailsitter_sitl.mavlink_bridge.check_worker import PIECE_BYTES, PIECE_ITEMS, split_dumps, split_loads
+from tailsitter_sitl.mavlink_bridge.check_worker import (
+    PIECE_BYTES,
+    PIECE_ITEMS,
+    WORKER_NICE,
+    CheckWorker,
+    split_dumps,
+    split_loads,
+)
+from tailsitter_sitl.mavlink_bridge.priority import may_leave_idle
 from tailsitter_sitl.missions.items import MAV_CMD_NAV_WAYPOINT, MissionItem
 from tailsitter_sitl.missions.reference import build_reference, enu_to_latlon_e7
 from tailsitter_sitl.vehicle.airframe import load_airframe
@@ -99,3 +112,54 @@ def test_a_mission_item_pickles_as_its_fields():
     plain = MissionItem(seq=1, frame=6, command=MAV_CMD_NAV_WAYPOINT, x=5, y=6, z=7.0)
     again = pickle.loads(pickle.dumps(plain))
     assert again == plain and hash(again) == hash(plain)
+
+
+class _Burn:
+    """A check whose 'build' burns ``cpu_s`` of the worker's CPU time (the result fields set)."""
+
+    def __init__(self, cpu_s: float) -> None:
+        self.cpu_s = cpu_s
+        self.ref = self.join = self.error = self.path_points = self.targets = None
+        self.wall, self.done = 0.0, False
+
+
+def _burn(check: _Burn) -> None:
+    start = time.process_time()
+    while time.process_time() - start < check.cpu_s:
+        pass
+    check.wall = time.process_time() - start
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE") or not may_leave_idle(),
+                    reason="idle priority and its undoing: Linux, with CAP_SYS_NICE or RLIMIT_NICE >= 20")
+def test_the_worker_runs_idle_and_is_raised_while_starved():
+    """The worker and both threads run at SCHED_IDLE; a worker sharing its only core with a busy
+    process gets (almost) nothing at idle priority, so ``poll`` finds it starved, raises it (and the
+    threads) to normal priority at nice +10, and the check completes; idle again after it."""
+    worker = CheckWorker(_burn)
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        tids = (worker.proc.pid, worker.reader.native_id, worker.sender.native_id)
+        for _ in range(200):  # (the threads set their own policy as they start: a handshake on it)
+            if all(os.sched_getscheduler(t) == os.SCHED_IDLE for t in tids):
+                break
+            time.sleep(0.01)
+        assert [os.sched_getscheduler(t) for t in tids] == [os.SCHED_IDLE] * 3
+        assert os.getpriority(os.PRIO_PROCESS, worker.proc.pid) == WORKER_NICE
+        cpu = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(worker.proc.pid, {cpu})
+        os.sched_setaffinity(hog.pid, {cpu})
+        check = _Burn(0.3)
+        worker.submit(check)
+        deadline = time.monotonic() + 120.0  # (at idle priority beside the hog: ~0.3 % of a core, ~100 s)
+        while not check.done and time.monotonic() < deadline:
+            worker.poll()
+            time.sleep(0.01)
+        assert check.done and check.error is None, check.error
+        assert worker.raised == 1 and check.wall >= 0.3
+        worker.poll()  # nothing pending: back to idle
+        assert [os.sched_getscheduler(t) for t in tids] == [os.SCHED_IDLE] * 3
+    finally:
+        hog.kill()
+        hog.wait()
+        worker.close()

@@ -389,16 +389,16 @@ print(json.dumps([seen, k]))
         assert len(read_log(path, (TOPIC_STATE,))[TOPIC_STATE]) == steps
         return seen
 
-    from tailsitter_sitl.flightlog import _may_leave_idle, _set_idle
+    from tailsitter_sitl.mavlink_bridge.priority import may_leave_idle, set_idle
 
     idle, other = os.SCHED_IDLE, os.SCHED_OTHER
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:  # whether this machine lets a process go idle and back at all (a sandbox may refuse both)
-        both = _set_idle(child.pid, True) and _set_idle(child.pid, False)
+        both = set_idle(child.pid, True) and set_idle(child.pid, False)
     finally:
         child.kill()
         child.wait()
-    assert run((), "paced.mcap") == ([idle, other, idle] if _may_leave_idle() and both else [other] * 3)
+    assert run((), "paced.mcap") == ([idle, other, idle] if may_leave_idle() and both else [other] * 3)
     # Without CAP_SYS_NICE (a user's RLIMIT_NICE of 0) Linux refuses the raise: the writer then
     # stays at normal priority all along, never stuck idle on a busy machine.
     drop = ("setpriv", "--bounding-set=-sys_nice", "--inh-caps=-sys_nice")

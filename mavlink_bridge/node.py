@@ -50,6 +50,7 @@ COMPID = 1
 DEFAULT_HIL_URL = "udpin:127.0.0.1:4560"
 DEFAULT_GCS_URLS = ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14540")
 TICK = 0.01  # s of wall time between service ticks
+TICK_GRACE = 0.005  # s a due tick may wait for the plant's next state, to run right after its answer
 logger = logging.getLogger("tailsitter controller")
 LOG_SEVERITY = {  # MAV_SEVERITY -> the logging level of the line the controller writes on stderr
     mavlink.MAV_SEVERITY_EMERGENCY: logging.CRITICAL, mavlink.MAV_SEVERITY_ALERT: logging.CRITICAL,
@@ -230,21 +231,24 @@ class Autopilot:
         hil_sock = self.hil_link.sock
         socks = [hil_sock] + [link.sock for link in self.gcs_links]
         by_fd = {link.sock.fileno(): link for link in self.gcs_links}
-        next_tick = time.monotonic()
+        next_tick = time.monotonic() - TICK_GRACE
         while not self.stop_requested:
             now = time.monotonic()
-            if now >= next_tick:
-                self.tick(now)
-                next_tick = now + TICK
-            ready, _, _ = select.select(socks, [], [], max(0.0, next_tick - now))
-            if not ready:
-                continue
+            ready, _, _ = select.select(socks, [], [], max(0.0, next_tick + TICK_GRACE - now))
             now = time.monotonic()
-            for sock in ready:
+            served_plant = False
+            for sock in ready:  # the plant's state first (select keeps the order of socks)
                 if sock is hil_sock:
                     self._serve_hil(now)
+                    served_plant = True
                 else:
                     self._serve_gcs(by_fd[sock.fileno()], now)
+            # The services' tick right after an answer to the plant, in the time before its next
+            # state, never while one waits: a due tick waits up to TICK_GRACE for the next state.
+            if now >= next_tick and (served_plant or now >= next_tick + TICK_GRACE):
+                now = time.monotonic()
+                self.tick(now)
+                next_tick = now + TICK
 
     def summary(self) -> dict:
         nav = self.navigator

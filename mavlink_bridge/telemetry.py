@@ -46,6 +46,9 @@ STREAMS = {
     mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: "SR_TGT_HZ",
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: "SR_MIS_HZ",
 }
+# Streamed messages built per service tick (100 Hz; 200 a second; the default rates ask for 58.5): a
+# tick built all that were due at once (five at 10 Hz together, 1.5-3 ms), a late answer in real time.
+STREAMS_PER_TICK = 2
 # Not in pymavlink's common dialect: defined by mavlink_bridge.component_info, which builds them.
 MSG_ID_COMPONENT_INFORMATION, MSG_ID_COMPONENT_METADATA = 395, 397
 REQUESTABLE = set(STREAMS) | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_HEARTBEAT,
@@ -85,15 +88,27 @@ class TelemetryService:
         return True
 
     def tick(self, now: float) -> None:
+        """Send the streams that are due, the most overdue first, at most STREAMS_PER_TICK of them
+        (the rest stay due: the next tick, 10 ms on, sends them); each keeps its phase (due again one
+        interval after it was due, so its rate is the one asked), unless it fell a whole interval
+        behind."""
+        due: list[tuple[float, int, float]] = []
         for msg_id in STREAMS:
-            due = self.next_due.get(msg_id, 0.0)
-            if now >= due:
+            t_due = self.next_due.get(msg_id, 0.0)
+            if now >= t_due:
                 iv = self.interval(msg_id)
-                self.next_due[msg_id] = now + iv if math.isfinite(iv) else now + 0.5
                 if math.isfinite(iv):
-                    msg = self.build(msg_id, now)
-                    if msg is not None:
-                        self.ap.broadcast(msg)
+                    due.append((t_due, msg_id, iv))
+                else:  # off: looked at again in 0.5 s (a parameter may turn it on)
+                    self.next_due[msg_id] = now + 0.5
+        if len(due) > STREAMS_PER_TICK:
+            due.sort()
+        for t_due, msg_id, iv in due[:STREAMS_PER_TICK]:
+            again = t_due + iv
+            self.next_due[msg_id] = again if again > now else now + iv
+            msg = self.build(msg_id, now)
+            if msg is not None:
+                self.ap.broadcast(msg)
 
     # -- builders ---------------------------------------------------------------------------
     def build(self, msg_id: int, now: float) -> mavlink.MAVLink_message | None:

@@ -9,30 +9,33 @@ same navigator (airframe, home, laws) as at the fork; each check goes to it pick
 runs there, and its results come back (the reference, the join, the error, the log's path line, the
 wall time). The loop polls for them from its tick, never blocks on them.
 
-Both ways go in pieces, on threads of the controller, never on the loop. A 1,000-item result is
-about 3.7 MB pickled, and one C ``pickle.loads`` of it holds the GIL for 6-34 ms (quiet machine to
-load 8), beyond a control period; the pure-Python unpickler (which lets the loop take the GIL back)
-took 135-165 ms of the loop's CPU share for it, and the real-time loop missed ticks all along
-(tests/test_upload_realtime.py); pickling a 1,000-item check on the loop took 3.5 ms. So both are
-pickled split (``split_dumps``): every list or tuple longer than ``PIECE_ITEMS`` goes in pieces of
-that many items (a check's 1,000 items, a tuple, pickled whole held the GIL for 12.7 ms) and every
-large numpy array in a piece of its own, each its own pickle, loaded one by one with
-C ``pickle.loads`` (``split_loads``; the largest piece of a 1,000-item result 1.5 ms, most a few µs).
-A sender thread pickles and sends each check, a reader thread reads and loads each result, and both
-yield the GIL after every piece (``yield_gil``), so the loop waits at most about a piece for it. They
-wait on the pipe without the GIL; the loop's ``submit`` only queues a check and its ``poll`` only
-takes finished results (or a check's failure to be sent) from a queue.
-
-The worker and the two threads run at idle priority (``mavlink_bridge.priority``: SCHED_IDLE, CPU
-time the loop and the plant do not want), the worker's nice set to +10 for when it is raised. At nice
-+10 alone, a 1,000-item build on one core of two still delayed the loop's answers: in 3 alternating
-pairs of real-time upload runs, 4, 2 and 1 held inputs from the upload on at nice +10, 1, 0 and 0
-at idle priority (docs/performance.md). The loop's answers matter more than the build's speed (real
-time adapts its lead to the measured build time; lockstep holds the plant meanwhile), but a build
-must not starve on a busy machine: while a check is pending, ``poll`` samples the worker's CPU time
-every STARVE_WINDOW_S, and when it got less than STARVED_SHARE of a core the worker (at nice +10)
-and the threads go back to normal priority until no check is pending. Where Linux would not allow
-that raise (``priority.may_leave_idle``), they stay at normal priority, the worker at nice +10.
+Both ways go in pieces, never whole on the loop. A 1,000-item result is about 3.7 MB pickled, and
+one C ``pickle.loads`` of it holds the GIL for 6-34 ms (quiet machine to load 8), beyond a control
+period; the pure-Python unpickler (which lets the loop take the GIL back) took 135-165 ms of the
+loop's CPU share for it, and the real-time loop missed ticks all along (tests/test_upload_realtime.py);
+pickling a 1,000-item check on the loop took 3.5 ms. So both are pickled split (``split_dumps``):
+every list or tuple longer than ``PIECE_ITEMS`` goes in pieces of that many items (a check's 1,000
+items, a tuple, pickled whole held the GIL for 12.7 ms) and every large numpy array in a piece of
+its own, each its own pickle, loaded one by one with C ``pickle.loads`` (``PieceLoader``; the
+largest piece of a 1,000-item result 1.5 ms, most a few µs). A sender thread pickles and sends each
+check, yielding the GIL after every piece (``yield_gil``); the loop's ``submit`` only queues it. A
+reader thread reads each result's pieces (waiting on the pipe without the GIL) and queues them; the
+loop loads them itself, LOAD_SLICE_S at a time from its tick, which runs right after an answer to
+the plant (``Autopilot.run``). A reader thread that loaded them beside the loop, yielding after each
+piece, still cost the loop a piece at each of its own GIL releases (a 2.3 ms answer, probe).
+The worker runs at idle priority (``mavlink_bridge.priority``: SCHED_IDLE, CPU time the loop and
+the plant do not want), its nice set to +10 for when it is raised. At nice +10 alone, a 1,000-item
+build on one core of two still delayed the loop's answers: in 3 alternating pairs of real-time
+upload runs, 4, 2 and 1 held inputs from the upload on at nice +10, 1, 0 and 0 at idle priority
+(docs/performance.md). The loop's answers matter more than the build's speed (real time adapts its
+lead to the measured build time; lockstep holds the plant meanwhile), but a build must not starve
+on a busy machine: while a check is pending, ``poll`` samples the worker's CPU time every
+STARVE_WINDOW_S, and when it got less than STARVED_SHARE of a core the worker goes back to normal
+priority (at nice +10) until no check is pending. Where Linux would not allow that raise
+(``priority.may_leave_idle``), it stays at normal priority at nice +10. The two threads stay at
+normal priority: they hold the GIL while they pickle or take a piece, and one preempted there by
+the normal tasks (at idle priority) kept the loop waiting for the GIL (a 42 ms gap, 10 inputs held
+in a row, with the sender at idle priority: probe).
 
 The worker closes every file descriptor it inherited but its pipe (the UDP sockets, the flight
 log's pipes), so it can neither read a datagram nor keep a port or the log writer open, and it
@@ -56,10 +59,11 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from tailsitter_sitl.mavlink_bridge.priority import cpu_seconds, idle_thread, may_leave_idle, set_idle
+from tailsitter_sitl.mavlink_bridge.priority import cpu_seconds, may_leave_idle, set_idle
 from tailsitter_sitl.missions.items import MissionError
 
 WORKER_NICE = 10  # the worker's nice increment at normal priority (CFS weight about a tenth of the loop's)
+LOAD_SLICE_S = 0.001  # s of a poll spent at most loading a result (at least one piece)
 STARVE_WINDOW_S = 0.25  # s of wall time between two samples of the worker's CPU time, a check pending
 STARVED_SHARE = 0.25  # of a core: a worker that got less in a window is starved (raised to normal)
 PIECE_ITEMS = 64  # list items per piece of a split result (64 mission items load in about 0.3 ms)
@@ -127,31 +131,53 @@ def yield_gil() -> None:
     time.sleep(0)
 
 
-def split_loads(pieces: list[bytes], pause: Callable[[], None] | None = None) -> Any:
-    """The object of ``split_dumps``'s pieces, loaded one piece per C ``pickle.loads`` (``pause``
-    called after each)."""
-    objs: list[Any] = []
-    wholes: dict[tuple, list | tuple] = {}
+class PieceLoader:
+    """Loads ``split_dumps``'s pieces one C ``pickle.loads`` at a time (``step``), in order: the
+    object is ``result`` once ``done``."""
 
-    def load(pid: Any) -> Any:
+    def __init__(self, pieces: list[bytes]) -> None:
+        self.pieces, self.next = pieces, 0
+        self.objs: list[Any] = []
+        self._wholes: dict[tuple, list | tuple] = {}
+
+    @property
+    def done(self) -> bool:
+        return self.next >= len(self.pieces)
+
+    @property
+    def result(self) -> Any:
+        return self.objs[-1]
+
+    def _load(self, pid: Any) -> Any:
         kind, ids = pid
         if kind == "array":
-            return objs[ids[0]]
+            return self.objs[ids[0]]
         if kind not in ("list", "tuple"):
             raise pickle.UnpicklingError(f"unknown piece reference {kind!r}")
-        whole = wholes.get((kind, ids))
+        whole = self._wholes.get((kind, ids))
         if whole is None:
-            items = [x for i in ids for x in objs[i]]
-            whole = wholes[(kind, ids)] = items if kind == "list" else tuple(items)
+            items = [x for i in ids for x in self.objs[i]]
+            whole = self._wholes[(kind, ids)] = items if kind == "list" else tuple(items)
         return whole
 
-    for piece in pieces:
-        unpickler = pickle.Unpickler(io.BytesIO(piece))
-        unpickler.persistent_load = load  # type: ignore[assignment]
-        objs.append(unpickler.load())
-        if pause is not None:
-            pause()
-    return objs[-1]
+    def step(self, until: float | None = None) -> bool:
+        """Load the next piece, and more while ``time.perf_counter()`` is before ``until`` (None: all
+        of them); whether all are loaded."""
+        while not self.done:
+            unpickler = pickle.Unpickler(io.BytesIO(self.pieces[self.next]))
+            unpickler.persistent_load = self._load  # type: ignore[assignment]
+            self.objs.append(unpickler.load())
+            self.next += 1
+            if until is not None and time.perf_counter() >= until:
+                break
+        return self.done
+
+
+def split_loads(pieces: list[bytes]) -> Any:
+    """The object of ``split_dumps``'s pieces, loaded one piece per C ``pickle.loads``."""
+    loader = PieceLoader(pieces)
+    loader.step()
+    return loader.result
 
 
 def _serve(run_check: Callable[[Any], None], conn: Any, idle: bool) -> None:
@@ -182,25 +208,15 @@ def _serve(run_check: Callable[[Any], None], conn: Any, idle: bool) -> None:
             conn.send_bytes(piece)
 
 
-def _read(conn: Any, results: queue.SimpleQueue, idle: bool) -> None:
-    """The reader thread: each result read and loaded off the loop, in pieces (module docstring)."""
-    if idle:
-        idle_thread()
+def _read(conn: Any, results: queue.SimpleQueue) -> None:
+    """The reader thread: each result's pieces read off the loop (the pipe waited on without the
+    GIL) and queued whole; the loop loads them itself, a slice at a time (``CheckWorker.poll``)."""
     while True:
         try:
             pieces = [conn.recv_bytes() for _ in range(conn.recv())]
         except (EOFError, OSError):
             return  # (the worker is gone: poll fails its checks)
-        gc.disable()  # no collection inside the loading (it would hold the GIL over all its objects)
-        try:
-            results.put(split_loads(pieces, yield_gil))
-        except Exception as exc:  # noqa: BLE001 - a result that does not unpickle: the checks fail in poll
-            results.put((None, f"a check result did not unpickle: {type(exc).__name__}: {exc}"))
-        finally:
-            # A reference lives for the flight: frozen, as the node freezes its heap at the start,
-            # the full collections on the loop do not walk its tens of thousands of objects.
-            gc.freeze()
-            gc.enable()
+        results.put(("pieces", pieces))
 
 
 def _failed(check: Any, why: str) -> dict[str, Any]:
@@ -209,11 +225,9 @@ def _failed(check: Any, why: str) -> dict[str, Any]:
             "wall": getattr(check, "wall", 0.0), "error": MissionError(None, why, mavlink.MAV_MISSION_ERROR)}
 
 
-def _send(conn: Any, outbox: queue.SimpleQueue, results: queue.SimpleQueue, idle: bool) -> None:
+def _send(conn: Any, outbox: queue.SimpleQueue, results: queue.SimpleQueue) -> None:
     """The sender thread: each check pickled in pieces and sent off the loop (a 1,000-item check
     pickles in 3.5 ms, a missed tick in real time), the GIL yielded between pieces; None ends it."""
-    if idle:
-        idle_thread()
     while True:
         job = outbox.get()
         if job is None:
@@ -245,6 +259,8 @@ class CheckWorker:
         self._start()
 
     def _start(self) -> None:
+        self._loading: PieceLoader | None = None  # the result being loaded, a slice per poll
+        self._gc_was_enabled = True
         self._raised = False
         self._sample: tuple[float, float | None] | None = None  # (wall, the worker's CPU time)
         ctx = multiprocessing.get_context("fork")
@@ -254,13 +270,13 @@ class CheckWorker:
         self.proc.start()
         child.close()
         self.results: queue.SimpleQueue = queue.SimpleQueue()
-        self.reader = threading.Thread(target=_read, args=(self.conn, self.results, self.idle),
+        self.reader = threading.Thread(target=_read, args=(self.conn, self.results),
                                        name="check-results", daemon=True)
         self.reader.start()
         if getattr(self, "outbox", None) is not None:
             self.outbox.put(None)  # (the sender of the worker that stopped)
         self.outbox: queue.SimpleQueue = queue.SimpleQueue()
-        self.sender = threading.Thread(target=_send, args=(self.conn, self.outbox, self.results, self.idle),
+        self.sender = threading.Thread(target=_send, args=(self.conn, self.outbox, self.results),
                                        name="check-sender", daemon=True)
         self.sender.start()
 
@@ -274,25 +290,63 @@ class CheckWorker:
         self.pending[self._key] = check
         self.outbox.put((self._key, check))  # pickled and sent by the sender thread (a failure: a result)
 
-    def poll(self) -> None:
-        """On the loop: take every result that has come back (never blocks)."""
+    def poll(self, budget_s: float = LOAD_SLICE_S) -> None:
+        """On the loop (its tick, right after an answer to the plant): take every result that has
+        come back, loading a result's pieces for about ``budget_s`` s at most, the rest at the
+        next poll (never blocks)."""
+        until = time.perf_counter() + budget_s
         while True:
+            if self._loading is not None:
+                if not self._load_some(until):
+                    break
+                continue
             try:
                 key, fields = self.results.get_nowait()
             except queue.Empty:
                 break
-            if key is None:
+            if key == "pieces":
+                self._loading = PieceLoader(fields)
+            elif key is None:
                 self._fail_pending(fields)
-                continue
-            check = self.pending.pop(key, None)
-            if check is not None:
-                for name, value in fields.items():
-                    setattr(check, name, value)
-                check.done = True
+            else:
+                self._finish(key, fields)
         if self.pending and not self.proc.is_alive():
             self._fail_pending(f"the check worker exited (code {self.proc.exitcode})")
         if self.idle:
             self._pace(time.monotonic())
+
+    def _load_some(self, until: float) -> bool:
+        """Load the current result's pieces until ``until``; whether it is done (and finished)."""
+        loader = self._loading
+        assert loader is not None
+        if loader.next == 0:  # no collection inside the loading (it would walk all its objects)
+            self._gc_was_enabled = gc.isenabled()
+            gc.disable()
+        try:
+            done = loader.step(until)
+        except Exception as exc:  # noqa: BLE001 - a result that does not unpickle: its checks fail
+            done = True
+            self._loading = None
+            self._fail_pending(f"a check result did not unpickle: {type(exc).__name__}: {exc}")
+        if not done:
+            return False
+        if self._loading is not None:
+            self._loading = None
+            key, fields = loader.result
+            self._finish(key, fields)
+        # A reference lives for the flight: frozen, as the node freezes its heap at the start, the
+        # full collections on the loop do not walk its tens of thousands of objects.
+        gc.freeze()
+        if self._gc_was_enabled:
+            gc.enable()
+        return time.perf_counter() < until
+
+    def _finish(self, key: int, fields: dict[str, Any]) -> None:
+        check = self.pending.pop(key, None)
+        if check is not None:
+            for name, value in fields.items():
+                setattr(check, name, value)
+            check.done = True
 
     def _pace(self, now: float) -> None:
         """While a check is pending, every STARVE_WINDOW_S: a worker that got less than
@@ -318,9 +372,8 @@ class CheckWorker:
 
     def _set_raised(self, raised: bool) -> None:
         self._raised = raised
-        for tid in (self.proc.pid, self.reader.native_id, self.sender.native_id):
-            if tid is not None:
-                set_idle(tid, not raised)
+        if self.proc.pid is not None:
+            set_idle(self.proc.pid, not raised)
 
     def _fail_pending(self, why: str) -> None:
         for check in self.pending.values():

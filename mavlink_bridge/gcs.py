@@ -131,15 +131,18 @@ class GroundStation:
         if isinstance(types, str):
             types = (types,)
         deadline = time.monotonic() + timeout
+        next_alive = time.monotonic() + POLL_S
         while True:
             self._heartbeat()
-            left = deadline - time.monotonic()
+            now = time.monotonic()
+            left = deadline - now
             if left <= 0:
                 return None
+            if self.alive is not None and now >= next_alive:  # every POLL_S, the link busy or not (a
+                self.alive()  # steady stream of telemetry hid a dead plant from the launcher)
+                next_alive = now + POLL_S
             m = self.conn.recv_match(blocking=True, timeout=min(left, POLL_S))
             if m is None:
-                if self.alive is not None:
-                    self.alive()
                 continue
             kind = m.get_type()
             if self.tlog is not None and kind != "BAD_DATA":

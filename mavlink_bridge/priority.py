@@ -1,18 +1,18 @@
-"""Process and thread priorities (Linux scheduling policies) for the work beside a real-time loop.
+"""Process priorities (Linux scheduling policies) for the work beside a real-time loop.
 
-What runs beside the loop and the plant (the flight log's writer, the mission check's worker and its
-two threads) runs at idle priority, SCHED_IDLE: it gets only CPU time that no normal task wants, and
-a normal task that wakes takes its CPU at once. At nice +10 (SCHED_OTHER) a mission build still
-took a core's time slice from the loop (docs/performance.md). A task put at idle priority may starve
-on a machine whose cores are busy, so the owner raises it back to normal while it lags; Linux allows
-that only with CAP_SYS_NICE or an RLIMIT_NICE of 20 or more (``may_leave_idle``), and where it does
-not, the work stays at normal priority (with a positive nice) instead.
+What runs beside the loop and the plant in a process of its own (the flight log's writer, the
+mission check's worker) runs at idle priority, SCHED_IDLE: it gets only CPU time that no normal task
+wants, and a normal task that wakes takes its CPU at once. At nice +10 (SCHED_OTHER) a mission build
+still took a core's time slice from the loop (docs/performance.md). A task put at idle priority may
+starve on a machine whose cores are busy, so the owner raises it back to normal while it lags; Linux
+allows that only with CAP_SYS_NICE or an RLIMIT_NICE of 20 or more (``may_leave_idle``), and where
+it does not, the work stays at normal priority (with a positive nice) instead. A thread that holds
+the GIL is never put at idle priority: preempted there by a normal task, it keeps the loop waiting.
 """
 
 from __future__ import annotations
 
 import os
-import threading
 
 
 def may_leave_idle() -> bool:
@@ -49,12 +49,6 @@ def set_idle(pid: int, idle: bool) -> bool:
     except OSError:
         return False
     return True
-
-
-def idle_thread() -> bool:
-    """Put the calling thread, only it (Linux schedules the threads of a process one by one), at
-    idle priority; whether it was done. (Always allowed: it is never raised back.)"""
-    return set_idle(threading.get_native_id(), True)
 
 
 def cpu_seconds(pid: int | None) -> float | None:

@@ -133,18 +133,21 @@ def _burn(check: _Burn) -> None:
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE") or not may_leave_idle(),
                     reason="idle priority and its undoing: Linux, with CAP_SYS_NICE or RLIMIT_NICE >= 20")
 def test_the_worker_runs_idle_and_is_raised_while_starved():
-    """The worker and both threads run at SCHED_IDLE; a worker sharing its only core with a busy
-    process gets (almost) nothing at idle priority, so ``poll`` finds it starved, raises it (and the
-    threads) to normal priority at nice +10, and the check completes; idle again after it."""
+    """The worker runs at SCHED_IDLE (its threads in the controller at normal priority: they hold
+    the GIL); a worker sharing its only core with a busy process gets (almost) nothing at idle
+    priority, so ``poll`` finds it starved, raises it to normal priority at nice +10, and the check
+    completes; idle again after it."""
     worker = CheckWorker(_burn)
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        tids = (worker.proc.pid, worker.reader.native_id, worker.sender.native_id)
-        for _ in range(200):  # (the threads set their own policy as they start: a handshake on it)
-            if all(os.sched_getscheduler(t) == os.SCHED_IDLE for t in tids):
+        pid = worker.proc.pid
+        for _ in range(200):  # (the worker sets its own policy as it starts: a handshake on it)
+            if os.sched_getscheduler(pid) == os.SCHED_IDLE:
                 break
             time.sleep(0.01)
-        assert [os.sched_getscheduler(t) for t in tids] == [os.SCHED_IDLE] * 3
+        assert os.sched_getscheduler(pid) == os.SCHED_IDLE
+        assert [os.sched_getscheduler(t) for t in (worker.reader.native_id, worker.sender.native_id)] == \
+            [os.SCHED_OTHER] * 2
         assert os.getpriority(os.PRIO_PROCESS, worker.proc.pid) == WORKER_NICE
         cpu = min(os.sched_getaffinity(0))
         os.sched_setaffinity(worker.proc.pid, {cpu})
@@ -158,7 +161,7 @@ def test_the_worker_runs_idle_and_is_raised_while_starved():
         assert check.done and check.error is None, check.error
         assert worker.raised == 1 and check.wall >= 0.3
         worker.poll()  # nothing pending: back to idle
-        assert [os.sched_getscheduler(t) for t in tids] == [os.SCHED_IDLE] * 3
+        assert os.sched_getscheduler(pid) == os.SCHED_IDLE
     finally:
         hog.kill()
         hog.wait()

@@ -66,9 +66,10 @@ def _longest_hold(rtt: np.ndarray) -> int:
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "issue 10 open: B is accepted (11 of 11 runs at load 1, 2026-12-17 night) and the check is sent "
-    "and its result loaded off the loop, in pieces, but 3 of the last 4 runs still held 2-3 inputs in "
-    "a row, in stretches where every call of the loop ran slow (docs/performance.md): not yet reliable"))
+    "issue 10 open: the check is built at idle priority, sent and loaded in pieces, the loop's tick "
+    "after its answer; in 6 alternating pairs (2026-12-18) 3 passed, 2 held 2 inputs in a row, 1 "
+    "skipped, on a machine whose kernel thread kdamond takes 4 ms of a CPU every 0.51 s "
+    "(docs/performance.md): not yet reliable"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     launch = path_items(get_path("ascending-turn"), HOME, 4)
     write_waypoints(tmp_path / "launch.waypoints", Mission(HOME, launch))

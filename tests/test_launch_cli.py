@@ -114,6 +114,9 @@ def test_standalone_processes_reject_bad_input():
     assert r.returncode == 2 and "invalid choice" in r.stderr
 
 
+STOP_TICKS = 25  # control periods the stop may take to reach a real-time plant through the launcher
+
+
 def test_realtime_launch_with_speed_factor(tmp_path):
     argv = tailsitter("launch", "--realtime", "4", "--duration", "1", "--json", "--log-dir", str(tmp_path),
                       "--controller", "open-loop", *_ports())  # cheap enough for 4x real time under load
@@ -123,11 +126,14 @@ def test_realtime_launch_with_speed_factor(tmp_path):
     # The controller's t = 0 is the state it first answered armed; the plant is released when that
     # answer is applied, a tick or more later when it came late (114 ticks once on a starved
     # machine), and its log starts there while the flight ends at the controller's t = 1 s. The
-    # stop reaches the plant as the controller ends, within a tick or two (0-1 measured): so the log
-    # holds the 250 steps less the release's lag, not a fixed count.
+    # stop reaches the plant through the launcher (the MISSION_CURRENT COMPLETE to its ground station,
+    # then a signal) a few ticks after the controller's end: 0-3 ticks measured, and at 4x a tick is
+    # 1 ms of wall time, which a busy machine's scheduling alone can take several times over (3 ticks
+    # failed the old allowance of 2 in a fresh-clone run); STOP_TICKS allows 25 (25 ms), still far
+    # from a plant stopped early. So the log holds the 250 steps less the release's lag, not a fixed count.
     lag = (s["plant"]["release_usec"] - s["controller"]["release_usec"]) // 4000
     assert s["mode"] == "realtime" and 0 <= lag < 250
-    assert 250 - lag - 2 <= s["steps"] <= 250, (s["steps"], lag)
+    assert 250 - lag - STOP_TICKS <= s["steps"] <= 250, (s["steps"], lag)
     assert s["plant"]["realtime_factor"] < 4.4  # paced by the wall clock: never faster than asked
     assert s["plant"]["resent"] == 0  # real time never resends: a late answer holds the input
 

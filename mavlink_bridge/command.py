@@ -26,7 +26,6 @@ if TYPE_CHECKING:
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
-TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 FAILED = mavlink.MAV_RESULT_FAILED
 
@@ -102,10 +101,6 @@ class CommandService:
     def arm_disarm(self, link: Link, p: list, now: float) -> int:
         ap, nav = self.ap, self.ap.navigator
         if p[0] == 1.0:
-            if ap.hil.plant_heartbeat_pending(now) and not nav.released:
-                ap.statustext(mavlink.MAV_SEVERITY_WARNING,
-                              "Arming refused for now: no HEARTBEAT from the plant yet (on its launcher?)")
-                return TEMPORARILY_REJECTED
             if ap.hil.plant_released and not nav.released:
                 ap.statustext(mavlink.MAV_SEVERITY_CRITICAL,
                               "Arming denied: the plant is already off its launcher (flying without this "

@@ -57,9 +57,6 @@ MODE_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 MODE_CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 MODE_AUTO = mavlink.MAV_MODE_FLAG_AUTO_ENABLED
 HIL_TIMEOUT = 1.0  # s without a state: the plant link is down
-# s of states without a plant HEARTBEAT during which arming waits for one (ours sends it at its first
-# answer and at 1 Hz; a plant that sends none is armed as before once this has passed)
-PLANT_HEARTBEAT_WAIT_S = 2.0
 STEP_RUNS = 8  # consecutive equal time_usec steps that measure the plant's step
 AUTOPILOT_SYSID, AUTOPILOT_COMPID = 1, 1  # the controller, whose answers the plant takes
 PLANT_SYSID = 1
@@ -111,7 +108,6 @@ class HilService:
         self._step_prev: int | None = None  # time_usec of the last good state
         self._step_start = 0  # time_usec at the start of the current run
         self.plant_released: bool | None = None  # the plant's HEARTBEAT says it is off its launcher
-        self.states_from: float | None = None  # wall time of the first state since the (re)start
         self._relocks = 0  # the HIL link's relock count last seen (a new plant address)
         self._alive = False  # the link was alive at the last tick (for the lost/restored texts)
         self._jump: tuple[int, int] | None = None  # (run, last usec) of consecutive jumped states
@@ -159,8 +155,6 @@ class HilService:
         usec = msg.time_usec  # type: ignore[attr-defined]
         self.stats.states += 1
         self.last_wall = now
-        if self.states_from is None:
-            self.states_from = now
         if ap.mission.holds_plant():  # lockstep, an upload in flight being checked: answered after it
             self._held = msg
             self.stats.held += 1
@@ -209,7 +203,7 @@ class HilService:
         self.stats.plant_restarts += 1
         self.last_usec, self.last_answer, self._psi, self._jump = None, None, 0.0, None
         self.step_usec, self._step_run, self._step_prev = None, 0, None
-        self.plant_released, self.states_from = None, None
+        self.plant_released = None
         self.ap.navigator.plant_restarted()
 
     def _problem(self, msg: object, usec: int) -> str | None:
@@ -268,14 +262,6 @@ class HilService:
             self.xi[3] = psi
             self._psi = psi
         return psi
-
-    def plant_heartbeat_pending(self, now: float) -> bool:
-        """States come but no plant HEARTBEAT yet (for less than PLANT_HEARTBEAT_WAIT_S): whether the
-        plant is still on its launcher is not known yet. (A lockstep controller restarted beside a
-        flying plant read the resent states queued before the plant's HEARTBEAT one per wake-up, and
-        accepted an arm served meanwhile: tests/faults/test_restart.py, once in a fresh-clone run.)"""
-        return (self.plant_released is None and self.states_from is not None
-                and now - self.states_from < PLANT_HEARTBEAT_WAIT_S)
 
     def link_alive(self, now: float, timeout: float = HIL_TIMEOUT) -> bool:
         """Whether a state arrived within ``timeout`` s of wall time (else the plant link is down)."""

@@ -101,6 +101,7 @@ class CommandService:
     def arm_disarm(self, link: Link, p: list, now: float) -> int:
         ap, nav = self.ap, self.ap.navigator
         if p[0] == 1.0:
+            ap.plant_caught_up(now)  # a plant HEARTBEAT queued behind resent states is read first
             if ap.hil.plant_released and not nav.released:
                 ap.statustext(mavlink.MAV_SEVERITY_CRITICAL,
                               "Arming denied: the plant is already off its launcher (flying without this "

@@ -187,10 +187,15 @@ class Autopilot:
                 self.statustext(mavlink.MAV_SEVERITY_ERROR,
                                 f"{msg.get_type()} ignored: {type(exc).__name__}: {exc}"[:200])
 
-    def _serve_hil(self, now: float) -> None:
+    def plant_caught_up(self, now: float) -> None:
+        """Serve all that is queued on the HIL port now (a decision about the plant, e.g. arming, is
+        taken on everything it sent: its HEARTBEAT may wait behind resent states in lockstep)."""
+        self._serve_hil(now, drain=True)
+
+    def _serve_hil(self, now: float, drain: bool = False) -> None:
         # lockstep: one datagram per wake-up (the loop's next select comes back at once for another);
         # real time: all that is queued, so that only the newest state is flown
-        msgs = self.hil_link.recv(None if self.realtime else 1)
+        msgs = self.hil_link.recv(None if self.realtime or drain else 1)
         if self.realtime and len(msgs) > 1:  # behind a real-time plant: only its newest state is flown
             msgs = self.hil.newest(msgs)
         for msg in msgs:

@@ -32,7 +32,7 @@ from pymavlink import mavutil  # noqa: E402
 from tailsitter_sitl.vehicle.geodesy import Home
 
 HOME = Home()
-B_ITEMS = 20  # mission B's waypoints, one per second of flight; C is its last 6
+B_ITEMS = 26  # mission B's waypoints, one per second of flight; C is its last 6
 PAUSED, ACTIVE, COMPLETE, NOT_STARTED = (ml.MISSION_STATE_PAUSED, ml.MISSION_STATE_ACTIVE,
                                          ml.MISSION_STATE_COMPLETE, ml.MISSION_STATE_NOT_STARTED)
 
@@ -119,9 +119,14 @@ def flight(tmp_path_factory):
         assert gcs.command(ml.MAV_CMD_DO_SET_MODE, 1, 12) == ml.MAV_RESULT_ACCEPTED
         seen["paused2"] = _current(gcs, lambda m: m.mission_state == PAUSED)
         gcs.drain(0.2)
+        n_paused = len(gcs.reached)
         assert gcs.command(ml.MAV_CMD_DO_SET_MODE, 129, 4, 4) == ml.MAV_RESULT_ACCEPTED
         seen["resumed2"] = _current(gcs, lambda m: m.mission_state == ACTIVE)
-        gcs.drain(0.2)
+        # C's join starts on B's straight line, once an item is reached after the resume, not in the
+        # turn out of the loiter: from there, about one run in ten (CI, and beside two busy
+        # processes) needed a thrust or an elevon beyond its limit (T1 = 42 N), and C was refused
+        if not gcs.reached[n_paused:]:
+            assert gcs.recv("MISSION_ITEM_REACHED", 10.0) is not None, gcs.statustexts[-3:]
         # 4. a new upload in flight replaces the mission, flown from its item 0
         c = _further_on(b, B_ITEMS - 5)  # B's last 6 waypoints, at B's speed
         n_texts, n_reached = len(gcs.statustexts), len(gcs.reached)

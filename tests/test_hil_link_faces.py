@@ -108,6 +108,35 @@ def test_controller_answers_once_per_state(controller_face):
     assert gcs.wait_text("Plant restarted", 2.0)
 
 
+def test_arming_reads_a_plant_heartbeat_queued_behind_resent_states(controller_face):
+    """A controller started beside a flying plant (docs/hardening.md, "Restarts"): in lockstep the
+    plant's resent states queue up while the controller starts, and its HEARTBEAT (released) comes
+    behind them. The loop reads one HIL datagram per wake-up; an ARM served meanwhile must still
+    see that HEARTBEAT, sent before the command, and be denied."""
+    end, gcs = controller_face
+    for _ in range(50):  # the controller may still be binding its socket
+        first, _ = end.exchange(end.state_bytes(4000), expect=False)
+        if first is not None:
+            break
+        time.sleep(0.1)
+    assert first is not None
+    assert gcs.upload(path_items(PATH, Home(), 3)) == 0
+    usec = 4000
+    for _ in range(12):  # the plant's step measured: nothing else refuses the arm
+        usec += 4000
+        end.exchange(end.state_bytes(usec))
+    resent = end.state_bytes(usec)
+    for _ in range(300):  # the queue a controller finds when it starts beside a waiting plant
+        end.sock.sendto(resent, end.dest)
+    released = end.mav.heartbeat_encode(ml.MAV_TYPE_VTOL_DUOROTOR, ml.MAV_AUTOPILOT_INVALID,
+                                        ml.MAV_MODE_FLAG_SAFETY_ARMED, 0, ml.MAV_STATE_ACTIVE)
+    end.sock.sendto(released.pack(end.mav), end.dest)
+    n = len(gcs.statustexts)
+    assert gcs.arm() == ml.MAV_RESULT_DENIED
+    text = gcs.wait_text("Arming denied", 1.0, since=n)
+    assert text is not None and "already off its launcher" in text
+
+
 def test_plant_heartbeat_states_launcher_and_resend(tmp_path):
     port, = free_udp_ports(1)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

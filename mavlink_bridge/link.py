@@ -10,6 +10,10 @@ count of malformed packets (ignored). Who may talk on a link (docs/hardening.md,
   address that sends a message ``accept`` takes (any valid message by default). Datagrams from
   other addresses are then dropped unparsed and counted, until the locked peer has been silent for
   ``release_after`` s; the next accepted sender then takes the lock (``relocks`` counts it).
+  Given a ``peer`` (``--hil-peer``: ``tailsitter launch`` gives its plant's address), a udpin link
+  is pinned to that address from the start and for good, as a udpout link is to its own.
+* ``source_port``: a udpout link sends from that port (the plant, so that its controller can be
+  pinned to it); ``0`` (the default) lets the system pick one.
 * Signing (``sign``): MAVLink 2 signing with a 32-byte key. Incoming frames without a valid
   signature (unsigned, wrong key, or a replayed time stamp) are dropped by pymavlink's parser and
   counted in ``signing_rejects``; only HEARTBEAT and RADIO_STATUS may come unsigned, as ArduPilot
@@ -109,7 +113,8 @@ class Link:
     def __init__(self, url: str, sysid: int, compid: int,
                  accept: Callable[[mavlink.MAVLink_message], bool] | None = None,
                  release_after: float = RELEASE_AFTER, sign: bytes | None = None,
-                 frames: FrameReader | None = None) -> None:
+                 frames: FrameReader | None = None, peer: tuple[str, int] | None = None,
+                 source_port: int = 0) -> None:
         self.endpoint = parse_url(url)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -119,10 +124,12 @@ class Link:
                 # No SO_REUSEADDR: on Linux two UDP sockets that both set it may bind one port, and
                 # the second then takes the first one's datagrams (one HIL port, one pair).
                 self.sock.bind((ep.host, ep.port))
-                self.peer: tuple[str, int] | None = None
+                self.peer: tuple[str, int] | None = peer
             else:
                 if is_loopback(ep.host):  # not reachable from the machine's other interfaces
-                    self.sock.bind(("127.0.0.1", 0))
+                    self.sock.bind(("127.0.0.1", source_port))
+                elif source_port:
+                    self.sock.bind(("", source_port))
                 self.peer = (ep.host, ep.port)
         except OSError as exc:
             self.sock.close()
@@ -132,7 +139,8 @@ class Link:
         self.mav.robust_parsing = True
         self.accept = accept
         self.release_after = release_after
-        self.locked = ep.kind == "udpout"  # a udpout link's peer is its address, for good
+        self.pinned = ep.kind == "udpout" or peer is not None  # its peer is given, for good
+        self.locked = self.pinned
         self.peer_heard = float("-inf")  # monotonic time of the last datagram from the peer
         self.bad_packets = 0
         self.foreign = 0  # datagrams from an address other than the peer, dropped unparsed
@@ -204,8 +212,7 @@ class Link:
                 now = time.monotonic()
             if addr == self.peer:
                 self.peer_heard = now
-            elif self.locked and (self.endpoint.kind == "udpout"
-                                  or now - self.peer_heard < self.release_after):
+            elif self.locked and (self.pinned or now - self.peer_heard < self.release_after):
                 self.foreign += 1
                 continue
             fast = None if self.frames is None else self.frames.read(data, self.mav)

@@ -72,6 +72,7 @@ class AutopilotConfig:
     control_rate: float = DEFAULT_CONTROL_RATE
     home: Home = field(default_factory=Home)
     hil_url: str = DEFAULT_HIL_URL
+    hil_peer: tuple[str, int] | None = None  # the plant's address, pinned (None: the first plant locks)
     gcs_urls: tuple[str, ...] = DEFAULT_GCS_URLS
     realtime: bool = False
     duration: float | None = None  # flight length (s); default: the reference's
@@ -88,7 +89,7 @@ class Autopilot:
         self.controller_airframe = cfg.airframe
         self.realtime = cfg.realtime
         self.hil_link = Link(cfg.hil_url, SYSID, COMPID, accept=is_plant,  # locked onto one plant
-                             frames=FrameReader(HIL_TYPES))
+                             frames=FrameReader(HIL_TYPES), peer=cfg.hil_peer)
         self.gcs_links = [Link(u, SYSID, COMPID, sign=cfg.signing_key) for u in cfg.gcs_urls]
         self.mav = self.hil_link.mav  # encoder only: each link packs with its own sequence
         self.wall0 = time.monotonic()

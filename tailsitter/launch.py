@@ -23,7 +23,7 @@ from tailsitter_sitl.controller.catalog import CONTROLLER_NAMES, allocation_erro
 from tailsitter_sitl.foxglove_live import DEFAULT_HOST, DEFAULT_PORT, address_arg, address_text
 from tailsitter_sitl.mavlink_bridge.link import LinkError, parse_url
 from tailsitter_sitl.missions.catalog import DEFAULT_PATH, PATH_NAMES
-from tailsitter_sitl.supervisor import ChildDied, Supervisor
+from tailsitter_sitl.supervisor import ChildDied, Supervisor, free_udp_ports
 from tailsitter_sitl.vehicle.airframe import Airframe, load_airframe
 from tailsitter_sitl.vehicle.conventions import (
     DEFAULT_CONTROL_RATE,
@@ -133,6 +133,23 @@ def url_arg(text: str) -> str:
     return text
 
 
+def peer_arg(text: str) -> tuple[str, int]:
+    """``--hil-peer HOST:PORT`` (argparse type): the plant's address, checked as a URL's."""
+    try:
+        ep = parse_url(f"udpout:{text}")
+    except LinkError as exc:
+        raise argparse.ArgumentTypeError(f"--hil-peer takes HOST:PORT: {exc}") from None
+    return ep.host, ep.port
+
+
+def port_arg(text: str) -> int:
+    """``--source-port PORT`` (argparse type): 0..65535 (0: the system picks)."""
+    port = integer("--source-port", 0)(text)
+    if port > 65535:
+        raise argparse.ArgumentTypeError(f"--source-port must be a UDP port 0..65535, got {text!r}")
+    return port
+
+
 def speed_arg(text: str) -> float:
     return positive("speed factor")(text)
 
@@ -170,6 +187,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    f"ascending-turn path, {', '.join(f'{v:.4g}' for v in DEFAULT_SPAWN)})")
     s.add_argument("--url", type=url_arg, default=f"udpout:{DEFAULT_HIL}",
                    help=f"where the controller listens (default udpout:{DEFAULT_HIL})")
+    s.add_argument("--source-port", type=port_arg, default=0, metavar="PORT",
+                   help="send the states from this UDP port (launch gives one and pins its controller "
+                   "to it with --hil-peer; default: one the system picks)")
     s.add_argument("--physics-rate", type=positive("physics rate"), default=DEFAULT_PHYSICS_RATE)
     s.add_argument("--realtime", type=speed_arg, nargs="?", const=1.0, default=None, metavar="SPEED",
                    help="pace by the wall clock (optionally SPEED times real time); default lockstep")
@@ -192,6 +212,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="fly this analytic path (default: the reference built from the uploaded mission)")
     c.add_argument("--hil-url", type=url_arg, default=f"udpin:{DEFAULT_HIL}",
                    help=f"where the plant's states arrive (default udpin:{DEFAULT_HIL})")
+    c.add_argument("--hil-peer", type=peer_arg, default=None, metavar="HOST:PORT",
+                   help="take HIL datagrams from this address only, from the start (launch gives its "
+                   "plant's; default: the first plant to send locks the link, docs/hardening.md)")
     c.add_argument("--gcs-url", type=url_arg, default=DEFAULT_GCS, help=f"GCS link (default {DEFAULT_GCS})")
     c.add_argument("--api-url", type=url_arg, default=DEFAULT_API, help=f"API link (default {DEFAULT_API})")
     c.add_argument("--realtime", action="store_true", help="the plant runs in real time (no LOCKSTEP flag)")
@@ -278,7 +301,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     spool = args.log.parent if args.log is not None and args.log.parent.is_dir() else None
     try:
         proc = PlantProcess(af, args.spawn, args.url, args.rate, args.physics_rate, seed, args.home or Home(),
-                            args.realtime, args.resend_timeout, args.steps, spool_dir=spool)
+                            args.realtime, args.resend_timeout, args.steps, spool_dir=spool,
+                            source_port=args.source_port)
     except (ValueError, LinkError) as exc:
         raise UsageError(str(exc)) from None
     if args.mcap is not None:
@@ -333,7 +357,7 @@ def _autopilot(args: argparse.Namespace, boot: BootAnnouncer) -> Autopilot:
 
     cfg = AutopilotConfig(
         airframe=load_airframe(args.airframe), controller=args.controller, path=args.path,
-        control_rate=args.rate, home=args.home or Home(), hil_url=args.hil_url,
+        control_rate=args.rate, home=args.home or Home(), hil_url=args.hil_url, hil_peer=args.hil_peer,
         gcs_urls=(args.gcs_url, args.api_url), realtime=args.realtime, duration=args.duration,
         mission_timeout=args.mission_timeout, tlog=args.tlog, signing_key=signing_key(args),
     )
@@ -506,7 +530,12 @@ def _child_argvs(args: argparse.Namespace, plan: LaunchPlan) -> dict[str, list[s
     if args.airframe:
         common += ["--airframe", str(args.airframe)]
     hil = f"127.0.0.1:{args.hil_port}"
+    # The plant sends from a port picked here and the controller takes HIL datagrams from that
+    # address alone, from its first one: a stray sender with the plant's ids cannot lock the HIL
+    # port before the plant does (docs/hardening.md, "Peers").
+    source, = free_udp_ports(1)
     ctrl = ["controller", *common, "--controller", args.controller, "--hil-url", f"udpin:{hil}",
+            "--hil-peer", f"127.0.0.1:{source}",
             "--gcs-url", args.gcs_url, "--api-url", args.api_url,
             "--stats", str(plan.log_dir / "controller.json"), "--log", str(plan.flight_log)]
     if args.interactive:  # the ground station's link (QGC's port); a scripted flight's GCS records its own
@@ -522,8 +551,8 @@ def _child_argvs(args: argparse.Namespace, plan: LaunchPlan) -> dict[str, list[s
         ctrl += ["--duration", repr(args.duration)]
     if plan.realtime is not None:
         ctrl += ["--realtime"]
-    plant = ["sitl", *common, "--url", f"udpout:{hil}", "--log", str(plan.plant_log),
-             "--mcap", str(plan.plant_mcap),
+    plant = ["sitl", *common, "--url", f"udpout:{hil}", "--source-port", str(source),
+             "--log", str(plan.plant_log), "--mcap", str(plan.plant_mcap),
              spawn_option(reference_spawn(plan.reference, plan.airframe))]
     plant += ["--no-noise"] if plan.seed is None else ["--seed", str(plan.seed)]
     if plan.realtime is not None:

@@ -137,6 +137,7 @@ class PlantProcess:
         resend_timeout: float = 0.05,
         max_steps: int | None = None,
         spool_dir: Path | None = None,
+        source_port: int = 0,
     ) -> None:
         self.airframe = airframe
         self.home = home or Home()
@@ -158,7 +159,8 @@ class PlantProcess:
         self._ground_events = 0  # ground events already logged
         self.plant.substeps(self.dt)  # validate the rates now
         self.launch_state = self.plant.xi.copy()
-        self.link = Link(url, PLANT_SYSID, PLANT_COMPID, frames=FrameReader(HIL_TYPES))
+        self.link = Link(url, PLANT_SYSID, PLANT_COMPID, frames=FrameReader(HIL_TYPES),
+                         source_port=source_port)
         self.stats = PlantStats()
         self.stop_requested = False  # set by SIGTERM / SIGINT (run_plant): the loops end between steps
         self.released = False

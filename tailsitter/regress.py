@@ -339,13 +339,14 @@ def _argvs(case: Case, settings: Settings, run_dir: Path, ports: list[int]) -> d
 
     m = case.mission
     home = m.mission.home
-    hil, gcs_port, api_port = ports
+    hil, gcs_port, api_port, source = ports
     common = ["--rate", repr(settings.control_rate), "--home", f"{home.lat!r},{home.lon!r},{home.alt!r}"]
     airframe = m.airframe or settings.airframe
     if airframe:
         common += ["--airframe", airframe]
     ctrl = ["controller", *common, "--controller", case.controller,
-            "--hil-url", f"udpin:127.0.0.1:{hil}", "--gcs-url", f"udpout:127.0.0.1:{gcs_port}",
+            "--hil-url", f"udpin:127.0.0.1:{hil}", "--hil-peer", f"127.0.0.1:{source}",
+            "--gcs-url", f"udpout:127.0.0.1:{gcs_port}",
             "--api-url", f"udpout:127.0.0.1:{api_port}", "--stats", str(run_dir / "controller.json")]
     if settings.mcap:
         ctrl += ["--log", str(run_dir / "controller.mcap")]
@@ -353,6 +354,7 @@ def _argvs(case: Case, settings: Settings, run_dir: Path, ports: list[int]) -> d
     # airframe both use; the plant adds the eq (28) bias of the seed.
     spawn = reference_spawn(m.reference, load_airframe(airframe))
     plant = ["sitl", *common, spawn_option(spawn), "--url", f"udpout:127.0.0.1:{hil}",
+             "--source-port", str(source),
              "--log", str(run_dir / "plant.npz")]
     plant += ["--no-noise"] if settings.seed is None else ["--seed", str(settings.seed)]
     # The plant flies exactly the mission's steps t = 0 .. duration and stops by itself: the case
@@ -405,8 +407,8 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
         gcs = GroundStation("udpin:127.0.0.1:0", alive=alive)
     except OSError as exc:
         raise FlightError(f"cannot listen on UDP 127.0.0.1: {exc}") from None
-    hil, api = free_udp_ports(2)  # (bound by the controller's process, long after the pick)
-    argvs = _argvs(case, settings, run_dir, [hil, gcs.port, api])
+    hil, api, source = free_udp_ports(3)  # (bound by the children, long after the pick)
+    argvs = _argvs(case, settings, run_dir, [hil, gcs.port, api, source])
     res.facts["commands"] = [" ".join(["tailsitter", *argvs[k]]) for k in ("controller", "plant")]
     started = time.monotonic()
     try:

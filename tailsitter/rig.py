@@ -63,13 +63,16 @@ class Rig:
     ``gcs_url`` / ``api_url`` are where a ground station listens (``udpin:...``); ``hil_url`` is
     the controller's HIL endpoint. ``plant_args`` / ``controller_args`` are extra CLI options
     (``plant_args`` may name a ``--path`` or ``--mission``: see ``plant_argv``); ``plant=False``
-    starts the controller alone (``start_plant`` later).
+    starts the controller alone (``start_plant`` later). The controller takes HIL datagrams only
+    from ``plant_source`` (127.0.0.1:``plant_port``), the port the plant sends from, as ``launch``
+    pins them; ``plant=False`` leaves the HIL link unpinned (a test's own socket is the plant).
     """
 
     def __init__(self, controller_args: tuple[str, ...] = (), plant_args: tuple[str, ...] = (),
                  plant: bool = True, hil_port: int | None = None) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="tailsitter-rig-"))
-        hil, gcs, api = free_udp_ports(3)
+        hil, gcs, api, source = free_udp_ports(4)
+        self.plant_port = source if plant else 0
         self.hil_port = hil_port or hil
         self.gcs_url = f"udpin:127.0.0.1:{gcs}"
         self.api_url = f"udpin:127.0.0.1:{api}"
@@ -81,7 +84,7 @@ class Rig:
         self.controller = self.children.start(
             "controller", ["controller", "--hil-url", self.hil_url, "--gcs-url", f"udpout:127.0.0.1:{gcs}",
                            "--api-url", f"udpout:127.0.0.1:{api}", "--stats", str(self.controller_stats),
-                           *controller_args])
+                           *(["--hil-peer", f"127.0.0.1:{source}"] if plant else []), *controller_args])
         self.plant: subprocess.Popen | None = None
         if plant:
             self.start_plant()
@@ -89,6 +92,7 @@ class Rig:
     def start_plant(self, url: str | None = None) -> None:
         self.plant = self.children.start(
             "plant", ["sitl", "--url", url or f"udpout:127.0.0.1:{self.hil_port}",
+                      "--source-port", str(self.plant_port),
                       "--log", str(self.plant_log), *self.plant_args])
 
     def wait_ready(self) -> None:

@@ -8,7 +8,10 @@ from the plant, whose answer arrives; an answer to the stray would have been sen
 
 from __future__ import annotations
 
+import json
 import socket
+import subprocess
+import threading
 import time
 
 import numpy as np
@@ -20,7 +23,7 @@ from tailsitter_sitl.controller.flat import flat_state
 from tailsitter_sitl.mavlink_bridge import wire
 from tailsitter_sitl.mavlink_bridge.gcs import GroundStation
 from tailsitter_sitl.missions.paths import get_path
-from tailsitter_sitl.rig import Rig
+from tailsitter_sitl.rig import Rig, free_udp_ports, tailsitter
 from tailsitter_sitl.vehicle.airframe import load_airframe
 from tailsitter_sitl.vehicle.geodesy import Home
 
@@ -237,3 +240,41 @@ def test_a_stray_answer_cannot_release_or_redirect_the_plant(tmp_path):
     summary = rig.log()["summary"]
     assert summary["steps"] == 0 and summary["release_usec"] is None  # never released
     assert "released" not in rig.stderr("plant")
+
+
+def test_a_stray_with_the_plant_ids_cannot_take_the_hil_port_before_the_plant(tmp_path):
+    """``tailsitter launch`` pins its controller's HIL link to its own plant's address (``--hil-peer``,
+    ``--source-port``): a stray sending well-formed states with the plant's ids (1/25) to the HIL
+    port from before the launch and all through it is never answered, and the launch flies its
+    plant (unpinned, the stray took the port first: the plant was never answered, and the
+    controller was armed and released on the stray's states)."""
+    hil, gcs, api = free_udp_ports(3)
+    stray = PlantEnd(hil)
+    stop = threading.Event()
+
+    def spam() -> None:
+        k = 0
+        while not stop.is_set():
+            stray.send(stray.state(4000 * k))
+            k += 1
+            time.sleep(0.004)
+
+    sender = threading.Thread(target=spam, daemon=True)
+    sender.start()
+    try:
+        r = subprocess.run(tailsitter("launch", "--duration", "1", "--no-noise", "--json", "--timeout", "60",
+                                      "--log-dir", str(tmp_path), "--hil-port", str(hil),
+                                      "--gcs-url", f"udpout:127.0.0.1:{gcs}",
+                                      "--api-url", f"udpout:127.0.0.1:{api}"),
+                           capture_output=True, text=True, timeout=300)
+    finally:
+        stop.set()
+        sender.join(2.0)
+    answers = [m for m in stray.pending() if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
+    stray.close()
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(r.stdout)
+    assert s["status"] == "ok" and s["steps"] == 250
+    ctrl = json.loads((tmp_path / "controller.json").read_text())
+    assert ctrl["hil_foreign"] > 100  # the stray's datagrams, dropped unparsed
+    assert ctrl["hil"]["plant_restarts"] == 0 and answers == []

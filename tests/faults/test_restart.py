@@ -30,7 +30,7 @@ def _controller_argv(rig: Rig) -> list[str]:
     gcs, api = rig.gcs_url.rsplit(":", 1)[1], rig.api_url.rsplit(":", 1)[1]
     return ["controller", "--hil-url", rig.hil_url, "--gcs-url", f"udpout:127.0.0.1:{gcs}",
             "--api-url", f"udpout:127.0.0.1:{api}", "--stats", str(rig.controller_stats),
-            "--controller", "csfl", "--path", "ascending-turn"]
+            "--controller", "csfl", "--path", "ascending-turn", "--hil-peer", f"127.0.0.1:{rig.plant_port}"]
 
 
 def _kill(rig: Rig, name: str) -> None:

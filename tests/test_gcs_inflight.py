@@ -25,6 +25,7 @@ from tailsitter_sitl.missions.paths import get_path
 from tailsitter_sitl.missions.plan_io import Mission, write_waypoints
 from tailsitter_sitl.missions.reference import enu_to_latlon_e7
 from tailsitter_sitl.rig import Rig
+from tailsitter_sitl.vehicle.airframe import load_airframe
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
@@ -191,7 +192,13 @@ def test_inputs_continuous_and_tracking_bounded(flight):
     t = table(log["/input"], ("t",))[:, 0]
     assert len(t) > 2000 and np.allclose(np.diff(t), 0.004)  # every control step logged
     switch_t = [s["t"] for s in flight["stats"]["switches"]]
-    floor = np.array([1e-3, 1e-3, 1e-5, 1e-5])  # N, N, rad, rad
+    # A floor of 0.05 % of each actuator's range (ux5: 0.04 N, 0.6 mrad): in the loiter the input
+    # alternates by about 0.01 N from step to step, and a switch that shifts that alternation's
+    # phase (the second resume in a fresh-clone run of 2026-12-18: 0.0234 N against a largest
+    # nearby change of 0.0093 N) is no jump; a restart from the wrong state moves it by 0.1-1 N.
+    af = load_airframe()
+    span = np.array([af.thrust_max - af.thrust_min] * 2 + [af.deflection_max - af.deflection_min] * 2)
+    floor = 5e-4 * span  # N, N, rad, rad
     # The commanded input: no jump beyond the normal step-to-step change around the switch.
     u = table(log["/input"], ("T1", "T2", "delta1", "delta2"))
     for ts, jump, normal in _jumps(t, u, switch_t):

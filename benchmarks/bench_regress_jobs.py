@@ -38,11 +38,15 @@ def one(jobs: int, missions: list[str]) -> dict:
         r = subprocess.run(tailsitter("regress", "--json", "--jobs", str(jobs), "--log-dir", tmp, *missions),
                            capture_output=True, text=True, timeout=7200)
         wall = time.monotonic() - t0
-    cases = [json.loads(ln) for ln in r.stdout.splitlines() if ln.startswith("{")]
+    # ``regress --json`` prints one object: {"cases": [...], "flights", "failed", "wall_s"}
+    docs = [json.loads(ln) for ln in r.stdout.splitlines() if ln.startswith("{")]
+    if not docs:
+        raise SystemExit(f"regress --jobs {jobs} printed no JSON (exit {r.returncode}): {r.stderr[-2000:]}")
+    cases = docs[-1]["cases"]
     m = WALL.search(r.stderr)
     return {"jobs": jobs, "code": r.returncode, "cases": len(cases),
             "passed": sum(c["status"] == "passed" for c in cases),
-            "wall_s": float(m.group(2)) if m else wall, "process_wall_s": wall,
+            "wall_s": float(docs[-1].get("wall_s") or (m.group(2) if m else wall)), "process_wall_s": wall,
             "start_s": [c["facts"].get("start_s") for c in cases],
             "load_before": load0, "load_after": os.getloadavg()[0]}
 

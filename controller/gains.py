@@ -13,10 +13,12 @@ control period dt:
 * psi: discrete pole placement (Ackermann's formula) at z = exp(-dt / T_psi), the image of the
   continuous critically damped double pole -1/T_psi.
 
-The designs use scipy only (``scipy.signal.cont2discrete``, ``scipy.linalg.solve_discrete_are``),
-written as python-control's ``c2d``, ``dlqr`` and ``acker`` compute them, so the gains are the
-same to the bit (tests/test_gains.py checks them against python-control, the reference). That
-keeps python-control, and the matplotlib it imports, off the start path of the SITL processes.
+The designs use scipy.linalg only (``expm`` as ``scipy.signal.cont2discrete``'s zero-order hold
+uses it, ``solve_discrete_are``), written as python-control's ``c2d``, ``dlqr`` and ``acker``
+compute them, so the gains are the same to the bit (tests/test_gains.py checks them against
+python-control, the reference, and the hold against ``cont2discrete``). That keeps python-control,
+the matplotlib it imports, and scipy.signal (1 s of import) off the start path of the SITL
+processes.
 """
 
 from __future__ import annotations
@@ -25,8 +27,7 @@ from dataclasses import dataclass
 from math import exp
 
 import numpy as np
-from scipy.linalg import solve, solve_discrete_are
-from scipy.signal import cont2discrete
+from scipy.linalg import expm, solve, solve_discrete_are
 
 Q_XY = 1e3
 Q_Z = 1e6
@@ -39,8 +40,16 @@ def chain(order: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
     A = np.diag(np.ones(order - 1), 1)
     B = np.zeros((order, 1))
     B[-1, 0] = 1.0
-    Ad, Bd, _, _, _ = cont2discrete((A, B, np.eye(order), np.zeros((order, 1))), dt, "zoh")
-    return np.asarray(Ad), np.asarray(Bd)
+    return zoh(A, B, dt)
+
+
+def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation (Ad, Bd) of x' = A x + B u over dt: the upper rows of
+    expm(dt [[A, B], [0, 0]]), the operations of ``scipy.signal.cont2discrete(..., "zoh")``."""
+    em = np.vstack((np.hstack((A, B)), np.hstack((np.zeros((B.shape[1], A.shape[0])),
+                                                  np.zeros((B.shape[1], B.shape[1]))))))
+    ms = expm(dt * em)[:A.shape[0], :]
+    return np.asarray(ms[:, 0:A.shape[1]]), np.asarray(ms[:, A.shape[1]:])
 
 
 def chain_lqr(q: float, r: float, dt: float, order: int = 4) -> np.ndarray:

@@ -50,6 +50,22 @@ def test_gains_module_does_not_import_python_control() -> None:
     import sys
 
     code = ("import sys, tailsitter_sitl.controller.gains; "
-            "print('control' in sys.modules, 'matplotlib' in sys.modules)")
+            "print('control' in sys.modules, 'matplotlib' in sys.modules, 'scipy.signal' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.split() == ["False", "False"]
+    assert out.split() == ["False", "False", "False"]
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+@pytest.mark.parametrize("dt", [1 / 250.0, 1 / 400.0, 0.01, 0.1])
+def test_zero_order_hold_is_cont2discrete_to_the_bit(order: int, dt: float) -> None:
+    from scipy.signal import cont2discrete
+
+    from tailsitter_sitl.controller.gains import chain
+
+    A = np.diag(np.ones(order - 1), 1)
+    B = np.zeros((order, 1))
+    B[-1, 0] = 1.0
+    want = cont2discrete((A, B, np.eye(order), np.zeros((order, 1))), dt, "zoh")[:2]
+    got = chain(order, dt)
+    for g, w in zip(got, want):
+        assert g.shape == w.shape and g.tobytes() == np.asarray(w).tobytes()

@@ -123,15 +123,30 @@ def flight(tmp_path_factory):
         n_paused = len(gcs.reached)
         assert gcs.command(ml.MAV_CMD_DO_SET_MODE, 129, 4, 4) == ml.MAV_RESULT_ACCEPTED
         seen["resumed2"] = _current(gcs, lambda m: m.mission_state == ACTIVE)
-        # C's join starts on B's straight line, once an item is reached after the resume, not in the
-        # turn out of the loiter: from there, about one run in ten (CI, and beside two busy
-        # processes) needed a thrust or an elevon beyond its limit (T1 = 42 N), and C was refused
-        if not gcs.reached[n_paused:]:
-            assert gcs.recv("MISSION_ITEM_REACHED", 10.0) is not None, gcs.statustexts[-3:]
+        # C's join starts on B's straight line, two items past the resumed one, not in the turn out
+        # of the loiter: from there, about one run in ten (CI, and beside two busy processes) needed
+        # a propeller beyond its 40 N (T1 = 42 N) and C was refused. The resumed item itself is no
+        # handshake: the loiter may pass close to it, and it was reached 0.26 s of flight after the
+        # resume, still in the turn (T1 = 46 N on C's first leg, beside two busy processes).
+        past = seen["resumed2"].seq + 2
+        if not any(s >= past for s in gcs.reached[n_paused:]):
+            assert gcs.recv("MISSION_ITEM_REACHED", 15.0, cond=lambda m: m.seq >= past) is not None, \
+                gcs.statustexts[-3:]
         # 4. a new upload in flight replaces the mission, flown from its item 0
         c = _further_on(b, B_ITEMS - 5)  # B's last 6 waypoints, at B's speed
         n_texts, n_reached = len(gcs.statustexts), len(gcs.reached)
-        assert gcs.upload(c) == 0, gcs.statustexts[-3:]
+        # An open question (docs/ground-stations.md): beside two busy processes about one upload in
+        # six was refused as infeasible even from B's line (C's first leg needing T1 = 47 N). A
+        # refusal is the protocol's answer (MISSION_ACK error, B kept and flown on), so the test
+        # checks it and sends C again after the next item, at most twice.
+        seen["refused"] = 0
+        while (result := gcs.upload(c)) != 0 and seen["refused"] < 2:
+            assert result == ml.MAV_MISSION_INVALID, result  # refused by the check, not by the transfer
+            assert gcs.wait_text(f"Previous mission kept ({B_ITEMS + 1} items)", 2.0, since=n_texts)
+            assert _current(gcs, lambda m: m.total == B_ITEMS + 1).mission_state == ACTIVE  # B flown on
+            seen["refused"] += 1
+            assert gcs.recv("MISSION_ITEM_REACHED", 15.0) is not None, gcs.statustexts[-3:]
+        assert result == 0, gcs.statustexts[-3:]
         seen["upload"] = _current(gcs, lambda m: m.mission_state == ACTIVE and m.total == 7)
         reached = []
         while True:

@@ -135,8 +135,8 @@ def flight(tmp_path_factory):
         # 4. a new upload in flight replaces the mission, flown from its item 0
         c = _further_on(b, B_ITEMS - 5)  # B's last 6 waypoints, at B's speed
         n_texts, n_reached = len(gcs.statustexts), len(gcs.reached)
-        # An open question (docs/ground-stations.md): beside two busy processes about one upload in
-        # six was refused as infeasible even from B's line (C's first leg needing T1 = 47 N). A
+        # An open question (docs/ground-stations.md): beside two busy processes C was refused as
+        # infeasible in 2 of 11 runs even from B's line (C's first leg needing T1 = 47.55 N). A
         # refusal is the protocol's answer (MISSION_ACK error, B kept and flown on), so the test
         # checks it and sends C again after the next item, at most twice.
         seen["refused"] = 0

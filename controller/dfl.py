@@ -60,7 +60,7 @@ NIM_MAXITER = 20
 NIM_FAIL = 1e-6
 RIM_DAMPING = 0.1  # units of d k''/d lambda; see _advance_lambda
 RIM_ALPHA = 100.0  # 1/s, convergence rate of k'' (eq (20)): time constant 10 ms = 2.5 control periods
-RIM_RESEED = 20.0  # |k''| beyond which the proxy is re-seeded by a numerical solve (docs/controllers.md)
+RIM_RESEED = kn.RIM_RESEED  # |k''| beyond which the proxy is re-seeded by NIM (docs/controllers.md)
 
 # Hand-over between the inverses near a singular set (docs/controllers.md, "Hand-over"): when the
 # conditioning of the active inverse falls below its OFF and the other's is above that one's ON,
@@ -205,6 +205,29 @@ class DFL:
         self.project_gamma = project_gamma
         self._p2_pred: np.ndarray | None = None
         self._projection = 0.0  # |change of gamma| of the last projection, in m/s^3
+        # RIM's step in one compiled call (dfl_kernels.rim_step) where it needs no re-seed and no
+        # hand-over; per inverse its packed index array and hand-over thresholds.
+        self._fcfg = np.concatenate([self._coef, self._ups_coef, self._K.ravel(), self._k_psi,
+                                     self._u_min, self._u_max]).astype(np.float64)
+        self._packed = {i.name: self._pack(i) for i in (self.primary, self.secondary) if i is not None}
+        self._no_p2 = np.zeros(3)
+
+    def _pack(self, inv: _Inverse) -> tuple[np.ndarray, np.ndarray, bool]:
+        """(icfg, lim, project) of dfl_kernels.rim_step with ``inv`` active."""
+        other, lim = self.secondary if inv is self.primary else self.primary, [0.0, 0.0]
+        if other is None:
+            mode, a, b = kn.SELECT_NONE, inv, inv
+        elif inv is self.primary:  # hand over where inv's conditioning < its OFF and other's > its ON
+            mode, a, b, lim = kn.SELECT_FROM_PRIMARY, inv, other, [inv.off, other.on]
+        else:  # take back over where the primary's conditioning > its ON
+            mode, a, b, lim = kn.SELECT_BACK, other, other, [other.on, 0.0]
+        project = self.project_gamma and inv.name == "psi"
+        icfg = [len(inv.spec), *inv.spec.tolist()]
+        for blk in (a, b):
+            icfg += [len(blk.a_cond_rows), len(blk.a_cond_cols), *blk.a_cond_rows.tolist(),
+                     *blk.a_cond_cols.tolist()]
+        icfg += [mode, int(project), int(self.upsilon_method == "rim")]
+        return _index(icfg), np.array(lim, dtype=np.float64), project
 
     # -- the inverse -----------------------------------------------------------------------
     def _measured(self, xi: np.ndarray, gamma: np.ndarray | None = None) -> np.ndarray:
@@ -412,11 +435,11 @@ class DFL:
         except np.linalg.LinAlgError as exc:
             raise SingularFlatMapError(f"{self.name}: the Psi-inverse is singular here") from exc
 
-    def _input(self, t: float, xi: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _input(self, t: float, xi: np.ndarray, w: np.ndarray,
+               ref: FlatOutput) -> tuple[np.ndarray, np.ndarray]:
         """Virtual input nu (eq (13) and eq (14), errata E9) and the input u = Upsilon(chi, nu) (eq (15)),
         clipped to the actuators' limits (the DFL commands, and RIM predicts with, what can be
-        applied)."""
-        ref = self.reference.sigma(t)
+        applied), on the reference ``ref`` = sigma_d(t)."""
         ref_p = np.ascontiguousarray(ref.p, dtype=np.float64)
         ref_psi = np.ascontiguousarray(ref.psi, dtype=np.float64)
         u, nu = np.empty(4), np.empty(3)
@@ -446,6 +469,54 @@ class DFL:
     # -- the control law -------------------------------------------------------------------
     def step(self, t: float, xi: np.ndarray) -> np.ndarray:
         xi = np.ascontiguousarray(xi, dtype=np.float64)
+        ref = self.reference.sigma(t)
+        if self.method == "rim" and not self._reseed:
+            u = self._step_compiled(xi, ref)
+            if u is not None:
+                return u
+        return self._step_by_calls(t, xi, ref)
+
+    def _step_compiled(self, xi: np.ndarray, ref: FlatOutput) -> np.ndarray | None:
+        """RIM's step by dfl_kernels.rim_step: the same floats as ``_step_by_calls``, or None (and
+        nothing changed) where the step needs a re-seed, a hand-over or raises an error there."""
+        inv = self.inv
+        icfg, lim, project = self._packed[inv.name]
+        p2 = self._p2_pred
+        if p2 is None:
+            if project:  # the first step: the chain's p'' starts as the exact inverse's
+                return None
+            p2 = self._no_p2
+        out = np.empty(kn.OUT_LEN)
+        try:
+            status = kn.rim_step(xi, np.ascontiguousarray(ref.p, dtype=np.float64),
+                                 np.ascontiguousarray(ref.psi, dtype=np.float64), self.gamma, self.lam, p2,
+                                 self._thrusts, self._ups_info, self._prm, self._fcfg, icfg, lim, out)
+        except ZeroDivisionError:
+            return None
+        if status != kn.OK:
+            return None
+        m = len(inv.lam_idx)
+        self.gamma = out[kn.OUT_GAMMA:kn.OUT_GAMMA + 2]
+        self.lam = out[kn.OUT_LAM:kn.OUT_LAM + m]
+        internals = dict(zip(inv.lam_keys, self.lam.tolist()))
+        internals.update(zip(inv.k2_keys, out[kn.OUT_K2:kn.OUT_K2 + m].tolist()))
+        if project:
+            self._p2_pred = out[kn.OUT_P2:kn.OUT_P2 + 3]
+            self._projection = float(out[kn.OUT_PROJ])
+            internals["gamma_projection"] = self._projection
+        internals["inverse"] = 0.0 if inv.name == "psi" else 1.0
+        internals["handovers"] = float(self.handovers)
+        internals["reseeds"] = float(self.reseeds)
+        internals["nim_unconverged"] = float(self.nim_unconverged)
+        internals["nim_restarts"] = float(self.nim_restarts)
+        self.internals = internals
+        if self.af.elevon_drag != 0.0:
+            self.ups_restarts += int(self._ups_info[2])
+            self._report_upsilon()
+        return out[kn.OUT_U:kn.OUT_U + 4]
+
+    def _step_by_calls(self, t: float, xi: np.ndarray, ref: FlatOutput) -> np.ndarray:
+        """The step kernel by kernel: every case (NIM, re-seeds, hand-overs, errors)."""
         w = self._measured(xi, self.gamma)
         if self._projecting():  # gamma projected, in w too, before the inverse
             if self._p2_pred is None:  # first step: the chain's p'' starts as the exact inverse's
@@ -457,7 +528,7 @@ class DFL:
         else:
             k2, dk_dlam, J, Fa_inv = self._solve_rim_seeded(w)
         new_inv = self._select_inverse(J) if self.secondary is not None and J is not None else None
-        u, nu = self._input(t, xi, w)
+        u, nu = self._input(t, xi, w, ref)
         if new_inv is not None:
             self._hand_over(new_inv, w)
         elif self.method == "rim":

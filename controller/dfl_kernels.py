@@ -38,6 +38,8 @@ FLAT = 10
 # RIM on Upsilon's thrusts (eq (P12)): a proxy whose residual max |F| exceeds this (N) is re-seeded
 # from NIM's root (counted in ``DFL.ups_restarts``); nominally |F| stays below 1e-3 N.
 UPSILON_RESEED = 1.0
+# RIM's proxy: re-seeded by a numerical solve where |k''| exceeds this (controller.dfl, docs/controllers.md).
+RIM_RESEED = 20.0
 
 PSI, THETA = 0, 1
 
@@ -661,6 +663,102 @@ def advance_lambda_projected(xi: np.ndarray, u: np.ndarray, w: np.ndarray, nu: n
     return _damped_step(lam, dk, step, damping, lam_out)
 
 
+
+SLOW = 20  # rim_step: this step needs what only controller.dfl does (a re-seed, a hand-over, an error)
+
+# rim_step's packed arguments. fcfg: coef (3), Upsilon's coef (3), K (3 x 4), k_psi (2), u_min (4),
+# u_max (4). icfg: [len(spec), spec, then the hand-over's blocks: len(a_rows), len(a_cols), a_rows,
+# a_cols, len(b_rows), len(b_cols), b_rows, b_cols, mode, project, ups_rim]; lim: the thresholds.
+# out: u (4), nu (3), w (15), k2 (2), gamma (2), lam (2), p2_pred (3), the projection's change.
+OUT_U, OUT_NU, OUT_W, OUT_K2, OUT_GAMMA, OUT_LAM, OUT_P2, OUT_PROJ, OUT_LEN = 0, 4, 7, 22, 24, 26, 28, 31, 32
+SELECT_NONE, SELECT_FROM_PRIMARY, SELECT_BACK = 0, 1, 2
+
+
+@njit(cache=True)
+def rim_step(xi: np.ndarray, ref_p: np.ndarray, ref_psi: np.ndarray, gamma: np.ndarray, lam: np.ndarray,
+             p2_pred: np.ndarray, Tv: np.ndarray, ups_info: np.ndarray, prm: np.ndarray, fcfg: np.ndarray,
+             icfg: np.ndarray, lim: np.ndarray, out: np.ndarray) -> int:
+    """One RIM step of controller.dfl.DFL.step in one call, where it needs no re-seed and no
+    hand-over: the measured jet, the gamma projection (Psi), eq (18) and eq (19), the hand-over
+    test, the input (eq (13) to eq (15)), eq (21) and gamma's advance (eq (22)), in that order and
+    by the same kernels, so that the floats are those of the step made call by call. The results
+    into ``out``; ``Tv`` and ``ups_info`` (Upsilon's proxy and report) are written only when the
+    step is OK. Any other status (SLOW) leaves every argument but ``out`` as it was: the caller
+    makes the step call by call instead, which re-seeds, hands over or raises the right error."""
+    ns = icfg[0]
+    spec = icfg[1:1 + ns]
+    at = 1 + ns
+    na_r, na_c = icfg[at], icfg[at + 1]
+    a_rows, a_cols = icfg[at + 2:at + 2 + na_r], icfg[at + 2 + na_r:at + 2 + na_r + na_c]
+    at += 2 + na_r + na_c
+    nb_r, nb_c = icfg[at], icfg[at + 1]
+    b_rows, b_cols = icfg[at + 2:at + 2 + nb_r], icfg[at + 2 + nb_r:at + 2 + nb_r + nb_c]
+    at += 2 + nb_r + nb_c
+    mode, project, ups_rim = icfg[at], icfg[at + 1] != 0, icfg[at + 2] != 0
+    coef, ups_coef = fcfg[0:3], fcfg[3:6]
+    K = fcfg[6:18].reshape((3, 4))
+    k_psi0, k_psi1 = fcfg[18], fcfg[19]
+    u_min, u_max = fcfg[20:24], fcfg[24:28]
+    which, expl, _, lam_idx, k_rows, _, gamma_idx = _parts(spec)
+    n, m = expl.shape[0], lam_idx.shape[0]
+
+    w = np.zeros(15)
+    if measured(xi, gamma, gamma_idx, w) != OK:
+        return SLOW
+    g = gamma.copy()
+    change = 0.0
+    if project:  # DFL._project_gamma, RIM's map
+        for i in range(m):
+            w[lam_idx[i]] = lam[i]
+        status, change = project_gamma(w, spec, prm, p2_pred, False, g)
+        if status != OK:
+            return SLOW
+        for i in range(gamma_idx.shape[0]):
+            w[gamma_idx[i]] = g[i]
+    k2, dk, J, Fa_inv = np.empty(m), np.empty((m, m)), np.empty((4, 15)), np.empty((n, n))
+    status, _ = rim_solve(w, lam, spec, prm, k2, dk, J, Fa_inv)
+    if status != OK:
+        return SLOW
+    for i in range(m):
+        if not abs(k2[i]) < RIM_RESEED:
+            return SLOW
+    if mode == SELECT_FROM_PRIMARY:  # DFL._select_inverse
+        if conditioning(J, a_rows, a_cols) < lim[0] and conditioning(J, b_rows, b_cols) > lim[1]:
+            return SLOW
+    elif mode == SELECT_BACK:
+        if conditioning(J, a_rows, a_cols) > lim[0]:
+            return SLOW
+    u, nu = np.empty(4), np.empty(3)
+    thrusts, info = Tv.copy(), ups_info.copy()
+    status = feedback(xi, w, ref_p, ref_psi, K, k_psi0, k_psi1, prm, u_min, u_max, u, nu, thrusts,
+                      ups_rim, ups_coef, info)
+    if status != OK:
+        return SLOW
+    lam_new = np.empty(m)
+    if project:
+        status, _ = advance_lambda_projected(xi, u, w, nu, g, k2, lam, spec, coef, prm, lam_new)
+    else:
+        status, _ = advance_lambda(xi, u, w, nu, g, k2, dk, J, Fa_inv, lam, spec, coef, prm, lam_new)
+    if status != OK:
+        return SLOW
+    g_new = np.empty(2)
+    advance_gamma(which, g, nu, coef[1], g_new)
+    out[OUT_U:OUT_U + 4] = u
+    out[OUT_NU:OUT_NU + 3] = nu
+    out[OUT_W:OUT_W + 15] = w
+    for i in range(m):
+        out[OUT_K2 + i], out[OUT_LAM + i] = k2[i], lam_new[i]
+    out[OUT_GAMMA], out[OUT_GAMMA + 1] = g_new[0], g_new[1]
+    if project:  # the chain's p'' at the next step, as DFL.step
+        dt = coef[1]
+        half_dt2 = 0.5 * dt * dt
+        for i in range(3):
+            out[OUT_P2 + i] = w[9 + i] + dt * w[12 + i] + half_dt2 * nu[i]
+    out[OUT_PROJ] = change
+    Tv[:] = thrusts
+    ups_info[:] = info
+    return OK
+
 precompile([
     (air, (F8, F8, F8, A1)),
     (measured, (A1, A1, I1, A1)),
@@ -675,4 +773,5 @@ precompile([
     (nim_newton, (A1, A1, I1, A1, A1, A1, A1, A1)),
     (project_gamma, (A1, I1, A1, A1, types.boolean, A1)),
     (advance_lambda_projected, (A1, A1, A1, A1, A1, A1, A1, I1, A1, A1, A1)),
+    (rim_step, (A1, A2, A1, A1, A1, A1, A1, A1, A1, A1, I1, A1, A1)),
 ])

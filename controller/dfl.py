@@ -38,7 +38,6 @@ from __future__ import annotations
 from math import exp
 
 import numpy as np
-from scipy.optimize import root
 
 from tailsitter_sitl.controller import dfl_kernels as kn
 from tailsitter_sitl.controller.base import Reference
@@ -262,7 +261,9 @@ class DFL:
         target[0], target[1], target[2], target[3] = w[4], w[5], w[7], w[8]  # phi, theta, dphi, dtheta
         if self.nim_solver == "newton":
             x, converged, why, res = self._newton(w, target)
-        else:
+        else:  # (scipy.optimize: 0.2 s of import, only for this reference variant: not on the start path)
+            from scipy.optimize import root
+
             sol = root(self._scipy_residual(w, target), self._guess, jac=True, method="hybr",
                        options={"xtol": NIM_XTOL})
             x = np.ascontiguousarray(sol.x, dtype=np.float64)

@@ -153,6 +153,8 @@ def test_unconverged_nim_is_counted_or_fails():
     0.05 off) restarts once from the affine equations' exact solution (counted); with tolerances
     it cannot meet, the solve is counted unconverged and accepted only with a residual below
     NIM_FAIL, else it fails. scipy's root reporting failure is counted too."""
+    import scipy.optimize
+
     import tailsitter_sitl.controller.dfl as dfl
     from tailsitter_sitl.controller.flat import SingularFlatMapError
 
@@ -196,7 +198,7 @@ def test_unconverged_nim_is_counted_or_fails():
     truth = np.concatenate([s.p[2], s.p[3]])
     solution = truth[np.array(scipy_law.inv.unknown_idx) - 9]
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(dfl, "root", lambda fun, x0, **kw: Failed(solution))
+        mp.setattr(scipy.optimize, "root", lambda fun, x0, **kw: Failed(solution))  # (imported at the call)
         scipy_law.gamma = truth[np.array(scipy_law.inv.gamma_idx) - 9]
         scipy_law._solve_nim(scipy_law._measured(flat_state(s, AF), scipy_law.gamma))
     assert scipy_law.nim_unconverged == 1

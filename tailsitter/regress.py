@@ -21,19 +21,21 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import threading
 import time
 import tomllib
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from tailsitter_sitl.controller.catalog import ALLOCATION, CONTROLLER_NAMES, allocation_error
 from tailsitter_sitl.missions.catalog import FILES_DIR, PATH_NAMES
-from tailsitter_sitl.supervisor import ChildDied, Supervisor, free_udp_ports
+from tailsitter_sitl.supervisor import ChildDied, Spawner, Supervisor, free_udp_ports
 from tailsitter_sitl.vehicle.airframe import Airframe, load_airframe
 from tailsitter_sitl.vehicle.conventions import DEFAULT_CONTROL_RATE
 
@@ -295,6 +297,7 @@ class Settings:
     start: str = "mission-start"
     log_dir: Path = Path("runs")
     mcap: bool = False  # also have the controller write its MCAP flight log (controller --log)
+    fork_server: bool = True  # start the children from a fork server (tailsitter.zygote) where there is fork
 
     def as_dict(self) -> dict:
         return {"airframe": self.airframe or "ux5", "control_rate": self.control_rate,
@@ -318,15 +321,16 @@ class Result:
                 "breaches": self.breaches, "facts": self.facts, "wall_s": self.wall_s}
 
 
-def fly(case: Case, settings: Settings) -> Result:
-    """Fly one case end to end over MAVLink; the result carries the metrics (not yet checked)."""
+def fly(case: Case, settings: Settings, spawner: Spawner | None = None) -> Result:
+    """Fly one case end to end over MAVLink; the result carries the metrics (not yet checked).
+    ``spawner`` starts its two processes (default: ``supervisor.spawn``, a fresh interpreter each)."""
     t_start = time.monotonic()
     res = Result(case)
     run_dir = settings.log_dir / case.slug
     run_dir.mkdir(parents=True, exist_ok=True)
     res.facts["log_dir"] = str(run_dir)
     try:
-        _fly(case, settings, run_dir, res)
+        _fly(case, settings, run_dir, res, spawner)
     except FlightError as exc:
         res.status, res.reason = "error", str(exc)
     res.wall_s = time.monotonic() - t_start
@@ -375,11 +379,11 @@ class _PlantDone(Exception):
 PLANT_EXIT_S = 60.0  # s of wall time the plant has, after COMPLETE, to fly its remaining steps
 
 
-def _fly(case: Case, settings: Settings, run_dir: Path, res: Result) -> None:
+def _fly(case: Case, settings: Settings, run_dir: Path, res: Result, spawner: Spawner | None) -> None:
     from tailsitter_sitl.mavlink_bridge.gcs import GcsError, GroundStation
 
     n_items = len(case.mission.items)
-    sup = Supervisor(run_dir, tail_lines=2)
+    sup = Supervisor(run_dir, tail_lines=2, spawner=spawner)
     ready: list[float] = []  # when the controller's ready HEARTBEAT came (the flight's clock starts)
 
     def alive() -> None:
@@ -529,18 +533,27 @@ def run(cases: list[Case], settings: Settings, jobs: int = 1,
 
     warm(logging.getLogger("tailsitter regress").info)
     lock = threading.Lock()
+    with ExitStack() as stack:
+        spawner = None
+        if settings.fork_server and hasattr(os, "fork") and cases:
+            # One warm process forks every flight's two processes (docs/regress.md, "Fork server"); made
+            # here, on the main thread, which lives as long as the run (its PR_SET_PDEATHSIG).
+            from tailsitter_sitl.zygote import Zygote
 
-    def one(case: Case) -> Result:
-        r = fly(case, settings)
-        if on_result is not None:
-            with lock:
-                on_result(r)
-        return r
+            settings.log_dir.mkdir(parents=True, exist_ok=True)
+            spawner = stack.enter_context(Zygote(settings.log_dir / "fork-server.err")).spawn
 
-    if jobs <= 1:
-        return [one(c) for c in cases]
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        return list(pool.map(one, cases))
+        def one(case: Case) -> Result:
+            r = fly(case, settings, spawner)
+            if on_result is not None:
+                with lock:
+                    on_result(r)
+            return r
+
+        if jobs <= 1:
+            return [one(c) for c in cases]
+        with ThreadPoolExecutor(max_workers=jobs) as pool:
+            return list(pool.map(one, cases))
 
 
 # -- reports ---------------------------------------------------------------------------------------

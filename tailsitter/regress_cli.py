@@ -67,6 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="folder for each flight's logs (default runs/regress-TIME-PID)")
     r.add_argument("--mcap", action="store_true",
                    help="also keep the controller's MCAP flight log of each case (for tailsitter plot)")
+    r.add_argument("--no-fork-server", action="store_true",
+                   help="start every flight's plant and controller as fresh interpreters, not forked from a "
+                   "warm fork server (docs/regress.md, \"Fork server\")")
     r.add_argument("--junit", type=Path, default=None, metavar="FILE", help="write a JUnit XML report here")
     r.add_argument("--json", action="store_true",
                    help="print one JSON object (every case and the totals) instead of the table")
@@ -92,7 +95,8 @@ def cmd_regress(args: argparse.Namespace) -> int:
         raise UsageError(f"--log-dir {log_dir}: {exc}") from None
     settings = rg.Settings(airframe=args.airframe, control_rate=args.rate,
                            seed=None if args.no_noise else args.seed, timeout=args.timeout,
-                           start=args.start, log_dir=log_dir, mcap=args.mcap)
+                           start=args.start, log_dir=log_dir, mcap=args.mcap,
+                           fork_server=not args.no_fork_server)
     check_bounds = None if args.update_bounds else bounds
     derived = {k: bounds.settings.get(k) for k in ("airframe", "control_rate", "noise", "seed")}
     if check_bounds is not None and bounds.settings and derived != {

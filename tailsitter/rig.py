@@ -8,12 +8,11 @@ to reach them.
 from __future__ import annotations
 
 import json
-import subprocess
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from tailsitter_sitl.supervisor import STOP_TIMEOUT, Supervisor, free_udp_ports, tailsitter
+from tailsitter_sitl.supervisor import STOP_TIMEOUT, Child, Supervisor, free_udp_ports, tailsitter
 
 if TYPE_CHECKING:
     from tailsitter_sitl.controller.base import Reference
@@ -85,7 +84,7 @@ class Rig:
             "controller", ["controller", "--hil-url", self.hil_url, "--gcs-url", f"udpout:127.0.0.1:{gcs}",
                            "--api-url", f"udpout:127.0.0.1:{api}", "--stats", str(self.controller_stats),
                            *(["--hil-peer", f"127.0.0.1:{source}"] if plant else []), *controller_args])
-        self.plant: subprocess.Popen | None = None
+        self.plant: Child | None = None
         if plant:
             self.start_plant()
 

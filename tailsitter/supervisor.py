@@ -31,8 +31,9 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Protocol
 
 RESERVED_PORTS = frozenset({14550, 14540, 4560})
 PICK_LOW = 20000  # free ports are picked from here (above MAVLink's usual ports) to the ephemeral range
@@ -101,7 +102,8 @@ def child_env() -> dict[str, str]:
     return dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
 
 
-def _pdeathsig() -> None:  # runs in the child between fork and exec
+def set_pdeathsig() -> None:
+    """SIGTERM to this process when its parent thread exits (run in a child between fork and exec)."""
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except OSError:  # not Linux: the child outlives a parent killed outright
@@ -112,10 +114,28 @@ def spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
     """Start ``tailsitter ARGV...`` with its stderr in ``err_path`` (see the module docstring)."""
     with err_path.open("w") as err:
         return subprocess.Popen(tailsitter(*argv), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=err, env=child_env(), preexec_fn=_pdeathsig)
+                                stderr=err, env=child_env(), preexec_fn=set_pdeathsig)
 
 
-def stop(procs: Iterable[subprocess.Popen | None], timeout: float = STOP_TIMEOUT) -> None:
+class Child(Protocol):
+    """What is used of a child: ``subprocess.Popen``, or ``tailsitter.zygote.ForkedChild``."""
+
+    pid: int
+    returncode: int | None
+
+    def poll(self) -> int | None: ...
+
+    def wait(self, timeout: float | None = None) -> int: ...
+
+    def send_signal(self, sig: int) -> None: ...
+
+    def kill(self) -> None: ...
+
+
+Spawner = Callable[[list[str], Path], Child]
+
+
+def stop(procs: Iterable[Child | None], timeout: float = STOP_TIMEOUT) -> None:
     """Stop each process in order: SIGTERM if it is running, wait up to ``timeout`` s, then SIGKILL."""
     for p in procs:
         if p is None:
@@ -146,20 +166,21 @@ class Supervisor:
     Used as a context manager, it stops them on leaving.
     """
 
-    def __init__(self, log_dir: Path, tail_lines: int = 3) -> None:
+    def __init__(self, log_dir: Path, tail_lines: int = 3, spawner: Spawner | None = None) -> None:
         self.log_dir = Path(log_dir)
         self.tail_lines = tail_lines
-        self.children: dict[str, subprocess.Popen] = {}
+        self.spawner: Spawner = spawner or spawn  # (a fork server's ``spawn``: tailsitter.zygote)
+        self.children: dict[str, Child] = {}
 
     def err(self, name: str) -> Path:
         return self.log_dir / f"{name}.err"
 
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+    def start(self, name: str, argv: list[str]) -> Child:
         """Start ``tailsitter ARGV...`` as child ``name`` (a running child of that name is stopped first)."""
         old = self.children.get(name)
         if old is not None:
             stop([old])
-        p = spawn(argv, self.err(name))
+        p = self.spawner(argv, self.err(name))
         self.children[name] = p
         return p
 

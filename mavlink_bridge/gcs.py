@@ -92,6 +92,7 @@ class GroundStation:
         self._texts = Reassembler()
         self.reached: list[int] = []  # every MISSION_ITEM_REACHED seq, in order
         self.progress: list[tuple[int, int, int]] = []  # every MISSION_CURRENT (seq, total, state)
+        self.completed = False  # a MISSION_CURRENT COMPLETE came from the vehicle
         self.last: dict[str, object] = {}
         self._next_hb = 0.0
         self._target_hb = -math.inf  # monotonic time of the autopilot's last HEARTBEAT
@@ -144,24 +145,39 @@ class GroundStation:
             m = self.conn.recv_match(blocking=True, timeout=min(left, POLL_S))
             if m is None:
                 continue
-            kind = m.get_type()
-            if self.tlog is not None and kind != "BAD_DATA":
-                if kind in SIM_TIME_TYPES and self._from_target(m):
-                    self.tlog.sim_time(m.time_usec)
-                self.tlog.frame(m)
-            self.last[kind] = m
-            if kind == "HEARTBEAT" and self._from_target(m):
-                self._target_hb = time.monotonic()
-            if kind == "STATUSTEXT":
-                text = self._texts.feed(m)
-                if text is not None:
-                    self.statustexts.append(text)
-            elif kind == "MISSION_ITEM_REACHED":
-                self.reached.append(m.seq)
-            elif kind == "MISSION_CURRENT":
-                self.progress.append((m.seq, m.total, m.mission_state))
+            kind = self._note(m)
             if (types is None or kind in types) and (cond is None or cond(m)):
                 return m
+
+    def _note(self, m: Any) -> str:
+        """Remember what a received message says (the tlog, the last of its type, texts, progress)."""
+        kind: str = m.get_type()
+        if self.tlog is not None and kind != "BAD_DATA":
+            if kind in SIM_TIME_TYPES and self._from_target(m):
+                self.tlog.sim_time(m.time_usec)
+            self.tlog.frame(m)
+        self.last[kind] = m
+        if kind == "HEARTBEAT" and self._from_target(m):
+            self._target_hb = time.monotonic()
+        if kind == "STATUSTEXT":
+            text = self._texts.feed(m)
+            if text is not None:
+                self.statustexts.append(text)
+        elif kind == "MISSION_ITEM_REACHED":
+            self.reached.append(m.seq)
+        elif kind == "MISSION_CURRENT":
+            self.progress.append((m.seq, m.total, m.mission_state))
+            if m.mission_state == mavlink.MISSION_STATE_COMPLETE and self._from_target(m):
+                self.completed = True
+        return kind
+
+    def read_queued(self) -> None:
+        """Read (and remember) every message already waiting on the link, without waiting for more."""
+        while True:
+            m = self.conn.recv_match(blocking=False)
+            if m is None:
+                return
+            self._note(m)
 
     def drain(self, seconds: float) -> None:
         """Read (and remember) everything that arrives for ``seconds``."""

@@ -420,8 +420,11 @@ def _fly(case: Case, settings: Settings, run_dir: Path, res: Result, spawner: Sp
         try:
             res.facts["end"] = gcs.fly_mission(case.mission.items, settings.timeout, settings.start,
                                                on_boot=start_plant, on_ready=on_ready)
-        except _PlantDone:
-            res.facts["end"] = "the plant flew the mission's steps (no MISSION_CURRENT COMPLETE)"
+        except _PlantDone:  # (what the vehicle said before the plant's end may still be queued: read it)
+            gcs.alive = None
+            gcs.read_queued()
+            res.facts["end"] = ("MISSION_CURRENT COMPLETE" if gcs.completed
+                                else "the plant flew the mission's steps (no MISSION_CURRENT COMPLETE)")
         _wait_plant(sup, gcs)
     except (ChildDied, GcsError) as exc:
         raise FlightError(str(exc)) from None

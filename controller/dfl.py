@@ -197,7 +197,8 @@ class DFL:
         self.gamma = jet0[np.array(self.inv.gamma_idx) - 9].copy()
         self.lam = jet0[np.array(self.inv.lam_idx) - 9].copy()
         self._guess = jet0[np.array(self.inv.unknown_idx) - 9].copy()  # NIM warm start
-        self.internals: dict[str, float] = {}
+        self._internals: dict[str, float] = {}
+        self._made: tuple | None = None  # a compiled step's (inverse, out, project, counters): see internals
         # While the Psi-inverse is active: keep the thrust-axis acceleration a state of the
         # controller's chain (_project_gamma). _p2_pred is the chain's p'' predicted for the next
         # step (None: take it from the exact inverse).
@@ -499,22 +500,46 @@ class DFL:
         m = len(inv.lam_idx)
         self.gamma = out[kn.OUT_GAMMA:kn.OUT_GAMMA + 2]
         self.lam = out[kn.OUT_LAM:kn.OUT_LAM + m]
-        internals = dict(zip(inv.lam_keys, self.lam.tolist()))
-        internals.update(zip(inv.k2_keys, out[kn.OUT_K2:kn.OUT_K2 + m].tolist()))
         if project:
             self._p2_pred = out[kn.OUT_P2:kn.OUT_P2 + 3]
             self._projection = float(out[kn.OUT_PROJ])
-            internals["gamma_projection"] = self._projection
-        internals["inverse"] = 0.0 if inv.name == "psi" else 1.0
-        internals["handovers"] = float(self.handovers)
-        internals["reseeds"] = float(self.reseeds)
-        internals["nim_unconverged"] = float(self.nim_unconverged)
-        internals["nim_restarts"] = float(self.nim_restarts)
-        self.internals = internals
+        # internals: built when read (the log reads them after the answer left; regress never)
+        self._made = (inv, out, project, self.handovers, self.reseeds, self.nim_unconverged,
+                      self.nim_restarts)
         if self.af.elevon_drag != 0.0:
             self.ups_restarts += int(self._ups_info[2])
             self._report_upsilon()
         return out[kn.OUT_U:kn.OUT_U + 4]
+
+    @property
+    def internals(self) -> dict[str, float]:
+        """The last step's internal values (the proxy, k'', the projection, the counters)."""
+        made = self._made
+        if made is not None:
+            self._made = None
+            self._internals = self._compiled_internals(*made)
+        return self._internals
+
+    @internals.setter
+    def internals(self, value: dict[str, float]) -> None:
+        self._made = None
+        self._internals = value
+
+    @staticmethod
+    def _compiled_internals(inv: _Inverse, out: np.ndarray, project: bool, handovers: int, reseeds: int,
+                            nim_unconverged: int, nim_restarts: int) -> dict[str, float]:
+        """``internals`` of a compiled step, the keys and floats ``_step_by_calls`` gives."""
+        m = len(inv.lam_idx)
+        internals = dict(zip(inv.lam_keys, out[kn.OUT_LAM:kn.OUT_LAM + m].tolist()))
+        internals.update(zip(inv.k2_keys, out[kn.OUT_K2:kn.OUT_K2 + m].tolist()))
+        if project:
+            internals["gamma_projection"] = float(out[kn.OUT_PROJ])
+        internals["inverse"] = 0.0 if inv.name == "psi" else 1.0
+        internals["handovers"] = float(handovers)
+        internals["reseeds"] = float(reseeds)
+        internals["nim_unconverged"] = float(nim_unconverged)
+        internals["nim_restarts"] = float(nim_restarts)
+        return internals
 
     def _step_by_calls(self, t: float, xi: np.ndarray, ref: FlatOutput) -> np.ndarray:
         """The step kernel by kernel: every case (NIM, re-seeds, hand-overs, errors)."""

@@ -69,8 +69,8 @@ class FlightReference:
         memo = self._memo
         s = memo.get(t)
         if s is None:
-            if len(memo) >= 4:
-                memo.clear()
+            if len(memo) >= 4:  # the oldest out (dicts keep their insertion order)
+                del memo[next(iter(memo))]
             s = memo[t] = self.segment_at(t).ref.sigma(t)  # type: ignore[attr-defined]
         return s
 

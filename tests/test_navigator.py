@@ -373,3 +373,38 @@ def test_a_failing_preparation_of_the_next_step_loses_no_log_or_progress():
     u = rig.step(2)
     assert u is not None and np.all(np.isfinite(u))
     assert len(rig.log.steps) == n + 2 and rig.log.steps[-1][0] == pytest.approx(f.t)
+
+
+def test_each_step_evaluates_the_reference_once():
+    """The next step's sigma_d (for the law) and the one after (for the hold's feed-forward) are
+    computed off the critical path, and never twice: the reference's memo keeps the last four
+    (it was cleared whole when full, and the law's and the feed-forward's sigma_d were computed
+    again: 416 evaluations in 200 steps). The feed-forward's time is t + dt, the law's k dt: the same
+    float in 184 of these 200 steps, so a step evaluates sigma_d once, sometimes twice."""
+    rig = Rig(controller="psi-dfl-rim", items=_items())
+    rig.release()
+    rig.step(5)
+    seg = rig.nav.flight.reference.current.ref
+    calls: list[float] = []
+    original, control = type(seg).sigma, rig.nav.control
+    inside = [False]  # (the rig's plant asks the reference for its states too: not counted)
+
+    def counted(self, t):
+        if inside[0]:
+            calls.append(t)
+        return original(self, t)
+
+    def navigating(*args):
+        inside[0] = True
+        try:
+            return control(*args)
+        finally:
+            inside[0] = False
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(type(seg), "sigma", counted)
+        mp.setattr(rig.nav, "control", navigating)
+        n = 200
+        rig.step(n)
+    assert len(set(calls)) == len(calls)  # no time evaluated twice
+    assert n <= len(calls) < 1.25 * n, len(calls)

@@ -51,6 +51,7 @@ PRELOAD = ("tailsitter_sitl.cli", "tailsitter_sitl.launch", "tailsitter_sitl.pla
            "tailsitter_sitl.controller.registry", "tailsitter_sitl.controller.dfl",
            "tailsitter_sitl.controller.csfl")
 _LEN = struct.Struct("<I")
+PR_SET_NAME = 15
 READY = "ready"
 
 
@@ -235,6 +236,7 @@ def _child(argv: list[str], err_path: str) -> None:
         signal.set_wakeup_fd(-1)
         signal.pthread_sigmask(signal.SIG_SETMASK, [])
         set_pdeathsig()
+        _name(f"tailsitter-{argv[0] if argv else ''}")
         sys.argv = ["tailsitter", *argv]
         from tailsitter_sitl.cli import main
 
@@ -257,6 +259,17 @@ def _child(argv: list[str], err_path: str) -> None:
                 pass
     finally:
         os._exit(code)
+
+
+def _name(name: str) -> None:
+    """The process's name in ps and top (Linux PR_SET_NAME, 15 bytes): its command line stays the
+    server's."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_NAME, name.encode()[:15], 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux
+        pass
 
 
 def _reap(out_fd: int, children: dict[int, int]) -> None:

@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tailsitter_sitl.supervisor import child_env, set_pdeathsig, tailsitter
+from tailsitter_sitl.supervisor import child_env, set_pdeathsig, tail, tailsitter
 
 # What the children's commands import (``tailsitter sitl`` and ``tailsitter controller``, with every
 # controller): loaded once in the server.
@@ -211,12 +211,8 @@ class Zygote:
         self.close()
 
 
-def _tail(path: Path, n: int = 3) -> str:
-    try:
-        lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
-    except OSError:
-        return "(no stderr)"
-    return " | ".join(lines[-n:]) or "(no stderr)"
+def _tail(path: Path) -> str:
+    return tail(path) or "(no stderr)"
 
 
 # -- the server ------------------------------------------------------------------------------------

@@ -67,9 +67,10 @@ def _longest_hold(rtt: np.ndarray) -> int:
 
 @pytest.mark.xfail(strict=False, reason=(
     "issue 10 open: the check is built at idle priority, sent and loaded in pieces, the loop's tick "
-    "after its answer; in 6 alternating pairs (2026-12-18) 3 passed, 2 held 2 inputs in a row, 1 "
-    "skipped, on a machine whose kernel thread kdamond takes 4 ms of a CPU every 0.51 s "
-    "(docs/performance.md): not yet reliable"))
+    "after its answer; in 6 alternating pairs (2026-12-18 night, a noisy spell) 3 passed, 2 held 2 "
+    "inputs in a row, 1 skipped; on 2026-12-18 morning 10 of 10 passed (8 alone, 2 in fresh-clone "
+    "suites; longest hold 1) and 2 of 2 skipped beside two busy processes; the machine's kernel "
+    "thread kdamond takes 4 ms of a CPU every 0.51 s (docs/performance.md): not yet shown reliable"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     launch = path_items(get_path("ascending-turn"), HOME, 4)
     write_waypoints(tmp_path / "launch.waypoints", Mission(HOME, launch))

@@ -134,11 +134,14 @@ def url_arg(text: str) -> str:
 
 
 def peer_arg(text: str) -> tuple[str, int]:
-    """``--hil-peer HOST:PORT`` (argparse type): the plant's address, checked as a URL's."""
+    """``--hil-peer HOST:PORT`` (argparse type): the plant's address, checked as a URL's host and port."""
+    if text.count(":") != 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected HOST:PORT, the plant's address "
+                                         "(e.g. 127.0.0.1:4561)")
     try:
         ep = parse_url(f"udpout:{text}")
-    except LinkError as exc:
-        raise argparse.ArgumentTypeError(f"--hil-peer takes HOST:PORT: {exc}") from None
+    except LinkError as exc:  # "endpoint 'udpout:...': why": said of what was given
+        raise argparse.ArgumentTypeError(f"{text!r}: {str(exc).split(': ', 1)[-1]}") from None
     return ep.host, ep.port
 
 

@@ -43,6 +43,10 @@ def test_sim_json_and_csv(tmp_path):
         (["sim", "--airframe", "/nonexistent/af.toml"], ["/nonexistent/af.toml", "not found"]),
         (["sim", "--rate", "300"], ["not a multiple"]),
         (["fly"], ["fly"]),
+        (["controller", "--hil-peer", "nonsense"], ["--hil-peer", "'nonsense'", "expected HOST:PORT"]),
+        (["controller", "--hil-peer", "127.0.0.1:99999"], ["--hil-peer", "port 99999 out of range"]),
+        (["controller", "--hil-peer", "999.1.1.1:5"], ["--hil-peer", "'999.1.1.1'", "not an IPv4"]),
+        (["sitl", "--source-port", "70000"], ["--source-port", "0..65535", "70000"]),
     ],
 )
 def test_bad_input_one_line_exit_2(args, words):

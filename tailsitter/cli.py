@@ -42,8 +42,9 @@ def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
     logging.basicConfig(level=level, format="%(name)s: %(message)s", stream=sys.stderr, force=True)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> int:
+    """Run the command ``argv``; ``parser``: one ``build_parser`` made before (the fork server's)."""
+    parser = parser or build_parser()
     try:
         args = parser.parse_args(argv)
         setup_logging(args.verbose, args.quiet)

@@ -43,6 +43,7 @@ if TYPE_CHECKING:
     from tailsitter_sitl.missions.items import MissionItem
     from tailsitter_sitl.missions.plan_io import Mission
     from tailsitter_sitl.missions.reference import MissionReference
+    from tailsitter_sitl.zygote import Zygote
 
 DEFAULT_BOUNDS = FILES_DIR / "bounds.toml"
 DEFAULT_MARGIN = 3.0
@@ -528,23 +529,36 @@ def check(res: Result, bounds: Bounds) -> Result:
     return res
 
 
+def _fork_server(settings: Settings) -> Zygote:
+    """One warm process forks every flight's two processes (docs/regress.md, "Fork server"); made on
+    the main thread, which lives as long as the run (its PR_SET_PDEATHSIG). Not yet waited for."""
+    from tailsitter_sitl.zygote import Zygote
+
+    settings.log_dir.mkdir(parents=True, exist_ok=True)
+    return Zygote(settings.log_dir / "fork-server.err", wait=False)
+
+
 def run(cases: list[Case], settings: Settings, jobs: int = 1,
         on_result: Callable[[Result], None] | None = None) -> list[Result]:
     """Fly every case (``jobs`` at a time); results in the order of ``cases``."""
-    # The numba kernels compile here, once, not in the first flight's processes (docs/performance.md).
+    from tailsitter_sitl.vehicle.jit import cache_warm
     from tailsitter_sitl.warmup import warm
 
-    warm(logging.getLogger("tailsitter regress").info)
     lock = threading.Lock()
     with ExitStack() as stack:
         spawner = None
+        server = None
+        # The numba kernels compile here, once, not in the first flight's processes (docs/performance.md).
+        # With their cache warm, the fork server imports its modules meanwhile (no compile races).
+        early = settings.fork_server and hasattr(os, "fork") and bool(cases) and cache_warm()
+        if early:
+            server = stack.enter_context(_fork_server(settings))
+        warm(logging.getLogger("tailsitter regress").info)
         if settings.fork_server and hasattr(os, "fork") and cases:
-            # One warm process forks every flight's two processes (docs/regress.md, "Fork server"); made
-            # here, on the main thread, which lives as long as the run (its PR_SET_PDEATHSIG).
-            from tailsitter_sitl.zygote import Zygote
-
-            settings.log_dir.mkdir(parents=True, exist_ok=True)
-            spawner = stack.enter_context(Zygote(settings.log_dir / "fork-server.err")).spawn
+            if server is None:
+                server = stack.enter_context(_fork_server(settings))
+            server.wait_ready()
+            spawner = server.spawn
 
         def one(case: Case) -> Result:
             r = fly(case, settings, spawner)

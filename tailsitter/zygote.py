@@ -30,6 +30,7 @@ Nothing here imports numpy or the bridge in the parent: cheap to import.
 from __future__ import annotations
 
 import atexit
+import gc
 import os
 import pickle
 import select
@@ -53,6 +54,7 @@ PRELOAD = ("tailsitter_sitl.cli", "tailsitter_sitl.launch", "tailsitter_sitl.pla
 _LEN = struct.Struct("<I")
 PR_SET_NAME = 15
 READY = "ready"
+_PARSER: Any = None  # the server's ``cli.build_parser()``, made once (serve) and used by every child
 
 
 class ZygoteError(RuntimeError):
@@ -135,7 +137,8 @@ class ForkedChild:
 class Zygote:
     """The fork server's handle (module docstring). Use as a context manager or ``close()``."""
 
-    def __init__(self, err_path: Path, ready_limit: float = 600.0) -> None:
+    def __init__(self, err_path: Path, ready_limit: float = 600.0, wait: bool = True) -> None:
+        """Start the server; with ``wait``, return once it is ready (else ``wait_ready`` does)."""
         self.err_path = Path(err_path)
         with self.err_path.open("w") as err:
             self.proc = subprocess.Popen(
@@ -149,11 +152,19 @@ class Zygote:
         self.codes: dict[int, int] = {}  # request id -> exit code of the children reaped so far
         self._next_id = 0
         self.lost = False
-        deadline = time.monotonic() + ready_limit  # a safety limit: the wait is on the ready message
-        while True:
+        self.ready_limit = ready_limit
+        self._ready = False
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self) -> None:
+        """Until the server has said it is ready (its imports done); ``ZygoteError`` if it exits."""
+        deadline = time.monotonic() + self.ready_limit  # a safety limit: the wait is on the ready message
+        while not self._ready:
             with self._lock:
                 got = self._in.read(0.05)
             if any(m == (READY,) for m in got):
+                self._ready = True
                 return
             if self.proc.poll() is not None or self._in.eof or time.monotonic() > deadline:
                 self.close()
@@ -174,6 +185,8 @@ class Zygote:
 
     def spawn(self, argv: list[str], err_path: Path) -> ForkedChild:
         """Fork ``tailsitter ARGV...`` with its stderr in ``err_path``."""
+        if not self._ready:
+            self.wait_ready()
         with self._lock:
             rid = self._next_id
             self._next_id += 1
@@ -237,7 +250,7 @@ def _child(argv: list[str], err_path: str) -> None:
         from tailsitter_sitl.cli import main
 
         try:
-            code = main(argv)
+            code = main(argv, _PARSER)
         except SystemExit as exc:
             code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
         except KeyboardInterrupt:
@@ -286,9 +299,17 @@ def serve() -> int:
     """The server's loop (module docstring)."""
     import importlib
 
+    global _PARSER
     set_pdeathsig()
     for name in PRELOAD:
         importlib.import_module(name)
+    from tailsitter_sitl.cli import build_parser
+
+    _PARSER = build_parser()  # (it imports every subcommand's module: once, here)
+    # What is loaded now lives as long as the server: frozen, so a child's first full collection
+    # (the node's before its loop, Autopilot.run) walks only what the child made (85 ms otherwise).
+    gc.collect()
+    gc.freeze()
     in_fd, out_fd = sys.stdin.buffer.fileno(), sys.stdout.buffer.fileno()
     wake_r, wake_w = os.pipe()
     os.set_blocking(wake_w, False)

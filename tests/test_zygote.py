@@ -47,6 +47,22 @@ def test_a_forked_child_has_its_stderr_exit_code_and_signals(tmp_path):
         assert (tmp_path / "server.err").read_text().strip() == ""
 
 
+def test_a_spawn_before_the_server_is_ready_waits_for_it_and_parses_as_a_fresh_process(tmp_path):
+    """``Zygote(wait=False)`` (regress starts it while it warms the kernels): the first spawn waits for
+    the server's ready message; the child parses with the server's one parser, word for word as a
+    fresh interpreter does."""
+    argv = ["sitl", "--rate", "fast"]  # an error of the parser itself (its --rate type)
+    fresh = subprocess.run(tailsitter(*argv), capture_output=True, text=True, timeout=120)
+    with Zygote(tmp_path / "server.err", wait=False) as z:
+        child = z.spawn(argv, tmp_path / "bad.err")
+        assert child.wait(60) == fresh.returncode == 2
+        first = (tmp_path / "bad.err").read_text()
+        again = z.spawn(argv, tmp_path / "again.err")  # the same parser, once more: nothing carried over
+        assert again.wait(60) == 2
+    assert first == (tmp_path / "again.err").read_text() == fresh.stderr
+    assert "argument --rate" in first and "fast" in first
+
+
 def test_children_die_with_the_server(tmp_path):
     z = Zygote(tmp_path / "server.err")
     try:

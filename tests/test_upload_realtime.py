@@ -66,11 +66,11 @@ def _longest_hold(rtt: np.ndarray) -> int:
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "issue 10 open: the check is built at idle priority, sent and loaded in pieces, the loop's tick "
-    "after its answer; in 6 alternating pairs (2026-12-18 night, a noisy spell) 3 passed, 2 held 2 "
-    "inputs in a row, 1 skipped; on 2026-12-18 morning 10 of 10 passed (8 alone, 2 in fresh-clone "
-    "suites; longest hold 1) and 2 of 2 skipped beside two busy processes; the machine's kernel "
-    "thread kdamond takes 4 ms of a CPU every 0.51 s (docs/performance.md): not yet shown reliable"))
+    "issue 10 open: on 2026-12-18 (a new machine, load about 1) 16 runs one at a time: 9 passed "
+    "(longest hold 1 step in each), 2 skipped as too loaded before the upload, and 5 failed; in the 4 "
+    "failures whose message was kept, mission B was refused at its first leg as infeasible (e.g. T1 = "
+    "40.07 N at t = 25.88 s, limits [-40, 40]) while A's reference was steady on its line: not an input gap; "
+    "the refusal is not reproduced by building B offline from a steady start (docs/performance.md)"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     launch = path_items(get_path("ascending-turn"), HOME, 4)
     write_waypoints(tmp_path / "launch.waypoints", Mission(HOME, launch))

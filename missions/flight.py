@@ -119,11 +119,28 @@ def speed_before(items: tuple[MissionItem, ...] | list[MissionItem], index: int)
 
 def mission_from(items: tuple[MissionItem, ...] | list[MissionItem], index: int, home: Home,
                  airframe: Airframe, start: FlatOutput, t0: float) -> object:
-    """The reference that flies ``items[index:]`` from the flat state ``start`` at ``t0``."""
+    """The reference that flies ``items[index:]`` from the flat state ``start`` at ``t0``: the spline's
+    own first leg from ``start``; where that cannot be flown, the first waypoint joined along a turn
+    and a line, a knot every JOIN_DT s (``build_reference(join=True)``, as a launch's join): a long
+    first leg is one 9th-order polynomial, which carries the start's jerk and snap (a join from a
+    loiter not yet settled) for seconds, into thrust beyond the limits; knots along the way let the
+    spline settle them. MissionError (the first one's) if neither can be flown (docs/missions.md)."""
     if not 0 <= index < len(items):
         raise MissionError(None, f"no item {index} to fly (the mission has {len(items)})")
-    return build_reference(list(items[index:]), home, airframe, start=start, t0=t0,
-                           cruise_speed=speed_before(items, index))
+    def build(join: bool) -> object:
+        return build_reference(list(items[index:]), home, airframe, start=start, t0=t0,
+                               cruise_speed=speed_before(items, index), join=join)
+
+    try:
+        return build(False)
+    except MissionError as exc:
+        first = first_position(items, home, index)
+        if first is None or exc.seq != first[0]:  # not the first leg's: a join cannot help
+            raise
+        try:
+            return build(True)
+        except MissionError:
+            raise exc from None
 
 
 def jet_of_state(xi: np.ndarray) -> FlatOutput:

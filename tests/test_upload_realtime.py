@@ -66,11 +66,12 @@ def _longest_hold(rtt: np.ndarray) -> int:
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "issue 10 open: on 2026-12-18 (a new machine, load about 1) 16 runs one at a time: 9 passed "
-    "(longest hold 1 step in each), 2 skipped as too loaded before the upload, and 5 failed; in the 4 "
-    "failures whose message was kept, mission B was refused at its first leg as infeasible (e.g. T1 = "
-    "40.07 N at t = 25.88 s, limits [-40, 40]) while A's reference was steady on its line: not an input gap; "
-    "the refusal is not reproduced by building B offline from a steady start (docs/performance.md)"))
+    "issue 10 open: on 2026-12-18 (a new machine, load about 1), 16 runs one at a time: 9 passed, 2 "
+    "skipped (two held inputs in a row before the upload), 5 failed with mission B refused at its first "
+    "leg (T1 = 40.3 N from an unsettled start: fixed, missions.flight.mission_from, docs/missions.md); "
+    "14 runs since: B accepted in all, 8 passed (longest hold 1), 4 skipped, 2 failed with a hold of "
+    "2 and 3 steps in the upload's window: as often as the loop held 2+ inputs before any upload, so "
+    "the machine's own stalls, not yet told apart from the upload's (docs/performance.md)"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     launch = path_items(get_path("ascending-turn"), HOME, 4)
     write_waypoints(tmp_path / "launch.waypoints", Mission(HOME, launch))

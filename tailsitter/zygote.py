@@ -161,10 +161,8 @@ class Zygote:
         """Until the server has said it is ready (its imports done); ``ZygoteError`` if it exits."""
         deadline = time.monotonic() + self.ready_limit  # a safety limit: the wait is on the ready message
         while not self._ready:
-            with self._lock:
-                got = self._in.read(0.05)
-            if any(m == (READY,) for m in got):
-                self._ready = True
+            self.pump(0.05)  # (sets _ready; another thread's replies are kept for it, not dropped)
+            if self._ready:
                 return
             if self.proc.poll() is not None or self._in.eof or time.monotonic() > deadline:
                 self.close()
@@ -176,7 +174,9 @@ class Zygote:
             if self.lost:
                 return
             for m in self._in.read(timeout):
-                if m[0] == "exit":
+                if m == (READY,):
+                    self._ready = True
+                elif m[0] == "exit":
                     self.codes[m[1]] = m[2]
                 else:
                     self._replies[m[1]] = m

@@ -17,7 +17,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 BENCHMARKS = ("bench_cli.py", "bench_model.py", "bench_controllers.py", "bench_mavlink.py", "bench_start.py",
               "bench_launch_load.py", "bench_memory.py", "bench_regress_jobs.py", "bench_fuzz.py",
-              "bench_propwash.py", "bench_log_writer.py")
+              "bench_propwash.py", "bench_log_writer.py", "bench_upload_holds.py")
 
 
 def main() -> int:

@@ -307,7 +307,7 @@ def serve() -> int:
 
     _PARSER = build_parser()  # (it imports every subcommand's module: once, here)
     # What is loaded now lives as long as the server: frozen, so a child's first full collection
-    # (the node's before its loop, Autopilot.run) walks only what the child made (85 ms otherwise).
+    # (the node's before its loop, Autopilot.run) walks only what the child made (87 ms otherwise).
     gc.collect()
     gc.freeze()
     in_fd, out_fd = sys.stdin.buffer.fileno(), sys.stdout.buffer.fileno()

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from tailsitter_sitl.rig import free_udp_ports, tailsitter
@@ -82,7 +83,10 @@ def test_kill_9_mid_flight_leaves_a_log_make_reader_opens(tmp_path: Path, victim
         # read until 1 s of flight is in (polled: the file offers no notification).
         while time.monotonic() < deadline and proc.poll() is None:
             if f.exists():
-                seen = _states(f)
+                try:
+                    seen = _states(f)
+                except McapError:  # read while a commit extends the file (page by page): polled again
+                    seen = []
                 if seen and seen[-1]["t"] >= 1.0:
                     break
             time.sleep(0.1)

@@ -69,10 +69,11 @@ def _longest_hold(rtt: np.ndarray) -> int:
     "issue 10 open: on 2026-12-18 (a new machine, load about 1), 16 runs one at a time: 9 passed, 2 "
     "skipped (two held inputs in a row before the upload), 5 failed with mission B refused at its first "
     "leg (T1 = 40.3 N from an unsettled start: fixed, missions.flight.mission_from, docs/missions.md); "
-    "24 runs since: B accepted in all, 14 passed (longest hold 1), 7 skipped, 3 failed with a hold of "
-    "2-3 steps in the upload's window; in the last 10, paired, the loop held 2+ inputs in a row before "
-    "the upload in 3 runs and in its window in 1 (sign test on the 4 discordant runs: p = 0.63): the "
-    "machine's own stalls, as often without an upload (docs/performance.md)"))
+    "24 runs since (B refused in none of the 22 whose output was kept): 14 passed (longest hold 1), 7 "
+    "skipped, 3 failed with a hold of 2-3 steps in the upload's window; in the last 10, paired, the "
+    "loop held 2+ inputs in a row before the upload in 3 runs and in its window in 1 (sign test on the "
+    "4 discordant runs: p = 0.63): no sign that the upload adds to the machine's own stalls, not shown "
+    "that it never does (docs/performance.md)"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     launch = path_items(get_path("ascending-turn"), HOME, 4)
     write_waypoints(tmp_path / "launch.waypoints", Mission(HOME, launch))

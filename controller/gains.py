@@ -24,6 +24,7 @@ processes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from math import exp
 
 import numpy as np
@@ -95,8 +96,8 @@ class DFLGains:
     @classmethod
     def paper(cls, control_rate: float, q_xy: float = Q_XY, q_z: float = Q_Z, r: float = R_NU,
               t_psi: float = T_PSI) -> DFLGains:
-        dt = 1.0 / control_rate
-        return cls(chain_lqr(q_xy, r, dt), chain_lqr(q_z, r, dt), critically_damped(t_psi, dt), dt)
+        """The paper's design at ``control_rate``; designed once per set of arguments (``_paper``)."""
+        return _paper(float(control_rate), float(q_xy), float(q_z), float(r), float(t_psi))
 
     def closed_loop_poles(self) -> dict[str, np.ndarray]:
         """Discrete closed-loop eigenvalues of each chain (all inside the unit circle)."""
@@ -108,3 +109,16 @@ class DFLGains:
 
     def as_dict(self) -> dict[str, list[float]]:
         return {"xy": self.xy.tolist(), "z": self.z.tolist(), "psi": self.psi.tolist(), "dt": self.dt}
+
+
+@lru_cache(maxsize=64)
+def _paper(control_rate: float, q_xy: float, q_z: float, r: float, t_psi: float) -> DFLGains:
+    """``DFLGains.paper``, memoised: the two DAREs took 2.5 ms warm and 10.8 ms in a controller's
+    first flight, inside the step that releases the vehicle (3 held inputs at 250 Hz in real time;
+    the parameter check at boot designs the same gains, so the release now finds them). The arrays
+    are read-only, so the one instance can be shared."""
+    dt = 1.0 / control_rate
+    xy, z, psi = chain_lqr(q_xy, r, dt), chain_lqr(q_z, r, dt), critically_damped(t_psi, dt)
+    for a in (xy, z, psi):
+        a.flags.writeable = False
+    return DFLGains(xy, z, psi, dt)

@@ -77,6 +77,21 @@ def build_law(name: str, reference: Reference, airframe: Airframe, control_rate:
                project_gamma=project_gamma, nim_solver=nim_solver)
 
 
+def design_gains(name: str, control_rate: float, params: Mapping[str, float] | None = None) -> None:
+    """Design ``name``'s loop gains now (memoised: ``DFLGains.paper``), so that building the law
+    later, at a release, finds them; nothing to design for open-loop and csfl. An unknown name or
+    tunable is ``make_controller``'s to report: ignored here."""
+    if name in ("open-loop", "csfl") or name not in CLOSED_LOOP:
+        return
+    try:
+        p = _resolve(name, params)
+    except (KeyError, ValueError):
+        return
+    from tailsitter_sitl.controller.gains import DFLGains
+
+    DFLGains.paper(control_rate, q_xy=p["q_xy"], q_z=p["q_z"], r=p["r"], t_psi=p["t_psi"])
+
+
 def controller_gains(name: str, control_rate: float,
                      params: Mapping[str, float] | None = None) -> dict[str, object]:
     """The tunables of ``name`` and the loop gains they give at ``control_rate`` (for records)."""

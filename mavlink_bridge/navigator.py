@@ -43,7 +43,7 @@ from pymavlink.dialects.v20 import common as mavlink
 import tailsitter_sitl.controller.dfl  # noqa: F401
 from tailsitter_sitl.controller.catalog import allocation_error
 from tailsitter_sitl.controller.flat import FlatOutput, SingularFlatMapError, flat_input, flat_state
-from tailsitter_sitl.controller.registry import make_controller, singular_point
+from tailsitter_sitl.controller.registry import design_gains, make_controller, singular_point
 from tailsitter_sitl.mavlink_bridge import params as P
 from tailsitter_sitl.mavlink_bridge.heartbeat import MODE_HOLD, MODE_MISSION
 from tailsitter_sitl.mavlink_bridge.vtol_state import LandDetector, VtolFlight
@@ -252,6 +252,8 @@ class Navigator:
         # switch's reference is then built there (SwitchBuild); None: built here, on the spot.
         self.submit_build: Any = None
         self._switch_build: SwitchBuild | None = None  # the one in the worker (the newest request)
+        self._release_news: tuple | None = None  # (text, reference, kind) of a release not yet said
+        self.params_changed()
 
     # -- state ----------------------------------------------------------------------------------
     @property
@@ -275,7 +277,11 @@ class Navigator:
         return P.path_name(self.params)
 
     def params_changed(self) -> None:
-        pass  # the reference cache is keyed by MIS_PATH and the items (nothing else changes it)
+        """The controller's gains designed now for its parameters (not at the release: the step that
+        releases the vehicle must answer within a control period). The reference cache is keyed by
+        MIS_PATH and the items: nothing else changes it."""
+        name = self.controller_name
+        design_gains(name, self.control_rate, P.controller_options(self.params, name)["params"])
 
     # -- reference and mission checks -------------------------------------------------------------
     def home_item(self, items: tuple[MissionItem, ...] | list[MissionItem]) -> bool:
@@ -866,6 +872,7 @@ class Navigator:
         """After the input of the last ``compute`` was sent: prepare the next step's reference
         (``HoldCompensation.prepare``, sigma_d(t + dt) in the reference's memo), log the step, report
         progress, retry a deferred join (from the next step on)."""
+        self._announce_release()
         if self._unfinished is None:
             return
         f, xi = self._unfinished
@@ -947,8 +954,7 @@ class Navigator:
         self.vtol = VtolFlight(ref) if isinstance(ref, VtolReference) else None
         if kind == LOITER:
             self.flight = Flight(fref, ctrl, usec, math.inf, [], started=False)
-            self.port.statustext(mavlink.MAV_SEVERITY_INFO,
-                                 f"Released from the launcher into a loiter: {name}")
+            text = f"Released from the launcher into a loiter: {name}"
         else:
             forced = float(self.params.get("FLT_DURATION"))
             duration = forced or float(getattr(ref, "duration", 10.0))
@@ -956,11 +962,20 @@ class Navigator:
             self.flight = Flight(fref, ctrl, usec, duration, reach, forced=forced > 0)
             self.flight.progress = self._progress_of(reach, ref, kind)
             self.mission.current = reach[0][0] if reach else 0
-            self.port.statustext(mavlink.MAV_SEVERITY_INFO,
-                                 f"Released from the launcher: {name}, {duration:g} s")
+            text = f"Released from the launcher: {name}, {duration:g} s"
+        self._release_news = (text, ref, kind)  # said by finish_step, after the first answer
+        return self.flight
+
+    def _announce_release(self) -> None:
+        """The release's STATUSTEXT, its path on /paths (sampled here when the check did not: 1-2 ms)
+        and MISSION_CURRENT, once the release step's input has left (``finish_step``)."""
+        news, self._release_news = self._release_news, None
+        if news is None:
+            return
+        text, ref, kind = news
+        self.port.statustext(mavlink.MAV_SEVERITY_INFO, text)
         self._log_path(ref, 0.0, kind)
         self.send_mission_current()
-        return self.flight
 
     def _planned_reach_times(self, ref: object, kind: str, duration: float) -> list[tuple[int, float]]:
         """(seq, t) of each item: the mission reference's waypoint times, or for an analytic path

@@ -408,3 +408,46 @@ def test_each_step_evaluates_the_reference_once():
         rig.step(n)
     assert len(set(calls)) == len(calls)  # no time evaluated twice
     assert n <= len(calls) < 1.25 * n, len(calls)
+
+
+def test_the_release_step_designs_no_gains_and_says_the_release_after_its_answer():
+    """The step that releases the vehicle must answer within a control period. Its law's gains
+    (two DAREs: 2.5 ms warm, 10.8 ms in a controller's first flight) were designed inside it, and
+    its path sampled and its STATUSTEXT sent before the answer: 13-17 ms, 3 held inputs in real time
+    at 250 Hz. The gains are now designed with the parameters (``Navigator.params_changed``,
+    memoised: ``DFLGains.paper``), and the release is said by ``finish_step``, after the answer."""
+    import tailsitter_sitl.controller.gains as gains
+
+    gains._paper.cache_clear()  # (designed by the tests before: the navigator must design them itself)
+    rig = Rig(controller="psi-dfl-rim", items=_items())
+    rig.nav.set_armed(True)
+    assert rig.nav.set_mode(MODE_MISSION)
+    rig.port.clear()
+    designed: list[float] = []
+    original = gains.chain_lqr
+
+    def counted(q, r, dt, order=4):
+        designed.append(q)
+        return original(q, r, dt, order)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(gains, "chain_lqr", counted)
+        rig.usec += PERIOD_US
+        u = rig.nav.compute(rig.usec, rig.state())  # what the HIL service sends at once
+        assert u is not None and rig.nav.flight is not None and rig.nav.flight.t == 0.0
+        assert designed == []  # designed before the release, not in its step
+        assert rig.port.events == [] and rig.log.paths == []  # nothing said before the answer
+        rig.nav.finish_step()
+    texts = rig.port.texts()
+    assert len(texts) == 1 and texts[0].startswith("Released from the launcher: psi-dfl-rim, ")
+    assert rig.log.paths == ["reference"]
+    assert ("current", 1, 4, ml.MISSION_STATE_ACTIVE, 1) in rig.port.events
+    # a tunable set from the ground designs its gains when it is set, not at the next release
+    n = len(designed)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(gains, "chain_lqr", counted)
+        gains._paper.cache_clear()
+        rig.nav.params_changed()
+        assert len(designed) == n + 2  # x/y and z chains, designed now
+        rig.nav.params_changed()
+        assert len(designed) == n + 2  # and once

@@ -529,34 +529,49 @@ def check(res: Result, bounds: Bounds) -> Result:
     return res
 
 
-def _fork_server(settings: Settings) -> Zygote:
+def _fork_server(log_dir: Path) -> Zygote:
     """One warm process forks every flight's two processes (docs/regress.md, "Fork server"); made on
     the main thread, which lives as long as the run (its PR_SET_PDEATHSIG). Not yet waited for."""
     from tailsitter_sitl.zygote import Zygote
 
-    settings.log_dir.mkdir(parents=True, exist_ok=True)
-    return Zygote(settings.log_dir / "fork-server.err", wait=False)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    return Zygote(log_dir / "fork-server.err", wait=False)
+
+
+def early_fork_server(log_dir: Path) -> Zygote | None:
+    """The fork server, started now, before the missions load, so that its imports run beside
+    theirs (1.3-1.8 s that were spent before the first flight); None where there is no fork, or
+    where the kernels' cache is cold (``run`` then compiles them first, then starts it: two
+    processes never compile the same kernels). The caller closes it (a context manager)."""
+    from tailsitter_sitl.vehicle.jit import cache_warm
+
+    if not hasattr(os, "fork") or not cache_warm():
+        return None
+    return _fork_server(log_dir)
 
 
 def run(cases: list[Case], settings: Settings, jobs: int = 1,
-        on_result: Callable[[Result], None] | None = None) -> list[Result]:
-    """Fly every case (``jobs`` at a time); results in the order of ``cases``."""
+        on_result: Callable[[Result], None] | None = None, server: Zygote | None = None) -> list[Result]:
+    """Fly every case (``jobs`` at a time); results in the order of ``cases``. ``server``: a fork
+    server already started (``early_fork_server``; the caller closes it), else one is made here
+    (with ``settings.fork_server``)."""
     from tailsitter_sitl.vehicle.jit import cache_warm
     from tailsitter_sitl.warmup import warm
 
     lock = threading.Lock()
     with ExitStack() as stack:
         spawner = None
-        server = None
         # The numba kernels compile here, once, not in the first flight's processes (docs/performance.md).
         # With their cache warm, the fork server imports its modules meanwhile (no compile races).
-        early = settings.fork_server and hasattr(os, "fork") and bool(cases) and cache_warm()
-        if early:
-            server = stack.enter_context(_fork_server(settings))
-        warm(logging.getLogger("tailsitter regress").info)
+        # An early server (``early_fork_server``) means a warm cache: this process's kernels (for the
+        # metrics) then load where they are first used, beside the first flights (0.5 s before them).
+        if server is None:
+            if settings.fork_server and hasattr(os, "fork") and bool(cases) and cache_warm():
+                server = stack.enter_context(_fork_server(settings.log_dir))
+            warm(logging.getLogger("tailsitter regress").info)
         if settings.fork_server and hasattr(os, "fork") and cases:
             if server is None:
-                server = stack.enter_context(_fork_server(settings))
+                server = stack.enter_context(_fork_server(settings.log_dir))
             server.wait_ready()
             spawner = server.spawn
 

@@ -11,9 +11,11 @@ import json
 import logging
 import os
 import shlex
+import shutil
 import sys
 import tempfile
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 from tailsitter_sitl import regress as rg
@@ -77,22 +79,38 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_regress(args: argparse.Namespace) -> int:
+    with ExitStack() as stack:
+        return _regress(args, stack)
+
+
+def _regress(args: argparse.Namespace, stack: ExitStack) -> int:
     try:
         af = load_airframe(args.airframe)
         files = [rg.resolve_mission(m) for m in args.missions] or rg.shipped_missions()
-        missions = [rg.load_mission(f, af) for f in files]
-        bounds = rg.load_bounds(args.bounds, must_exist=not args.update_bounds)
-        cases = rg.plan_cases(missions, args.controllers, bounds)
     except rg.RegressError as exc:
         raise UsageError(str(exc)) from None
     for f in (args.junit,):
         if f is not None and not f.parent.exists():
             raise UsageError(f"--junit: folder {f.parent} does not exist")
     log_dir = args.log_dir or Path("runs") / f"{time.strftime('regress-%Y%m%d-%H%M%S')}-{os.getpid()}"
+    created = not log_dir.exists()
     try:
         log_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"--log-dir {log_dir}: {exc}") from None
+    # the fork server imports its modules while the missions load (closed with the stack)
+    server = None if args.no_fork_server else rg.early_fork_server(log_dir)
+    if server is not None:
+        stack.enter_context(server)
+    try:
+        missions = [rg.load_mission(f, af) for f in files]
+        bounds = rg.load_bounds(args.bounds, must_exist=not args.update_bounds)
+        cases = rg.plan_cases(missions, args.controllers, bounds)
+    except rg.RegressError as exc:
+        stack.close()  # the server stopped, then its folder gone if this run made it: nothing flew
+        if created:
+            shutil.rmtree(log_dir, ignore_errors=True)
+        raise UsageError(str(exc)) from None
     settings = rg.Settings(airframe=args.airframe, control_rate=args.rate,
                            seed=None if args.no_noise else args.seed, timeout=args.timeout,
                            start=args.start, log_dir=log_dir, mcap=args.mcap,
@@ -112,7 +130,7 @@ def cmd_regress(args: argparse.Namespace) -> int:
 
     logger.info(f"{len(cases)} flights ({args.jobs} at a time), logs in {log_dir}")
     t0 = time.monotonic()
-    results = rg.run(cases, settings, args.jobs, on_result=report)
+    results = rg.run(cases, settings, args.jobs, on_result=report, server=server)
     wall = time.monotonic() - t0
     logger.info(f"{len(results)} flights in {wall:.1f} s of wall time ({args.jobs} at a time)")
     code = 0 if all(r.status == "passed" for r in results) else 1

@@ -233,6 +233,7 @@ def test_bad_input_is_one_line_exit_2(tmp_path, make, argv, message):
     assert r.returncode == 2, r.stderr
     assert r.stderr.startswith("tailsitter: error: ") and r.stderr.count("\n") == 1, r.stderr
     assert message in r.stderr
+    assert not (tmp_path / "logs").exists()  # nothing flew: no log folder left (nor a fork server)
 
 
 def test_unknown_path_needs_controllers(tmp_path):

@@ -31,7 +31,8 @@ PASS = re.compile(r"MISSION_COUNT to MISSION_ACK ([\d.]+) s; (\d+) steps from th
                   r"held input, longest hold (\d+) step\(s\); whole flight: (\d+) steps, (\d+) held, "
                   r"longest (\d+)")
 SKIP = re.compile(r"(\d+) of (\d+) steps before the upload on a held input \(longest (\d+); from the upload "
-                  r"on: (\d+) of (\d+), longest (\d+)\)")
+                  r"on: (\d+) of (\d+), longest (\d+)[;)]")
+RUNS = re.compile(r"runs of 2\+ (?:before it|held in the window) at t = (\[.*?\]) s")
 RESULT = re.compile(r"\b1 (passed|failed|skipped|xfailed|xpassed)\b")
 
 
@@ -41,6 +42,9 @@ def one() -> dict:
     out = r.stdout + r.stderr
     res = RESULT.findall(out)
     row: dict = {"result": res[-1] if res else f"exit {r.returncode}", "ack_s": None}
+    runs = RUNS.search(out)  # (t, length) of the runs of 2+ held inputs the test names
+    if runs and runs.group(1) != "[]":
+        row["runs_2plus"] = runs.group(1)
     m = PASS.search(out)
     if m:
         ack, w_n, w_held, w_long, all_n, all_held, all_long = m.groups()
@@ -75,6 +79,7 @@ def main() -> int:
         b, w = row.get("before"), row.get("window")
         ack = f"{row['ack_s']:6.2f}" if row["ack_s"] is not None else f"{'-':>6s}"
         tail = f"  {row['tail']}" if "tail" in row else ""
+        tail += f"  runs of 2+ at (t, n): {row['runs_2plus']}" if "runs_2plus" in row else ""
         print(f"{k:4d} {row['result']:>8s} {_cells(b)} {_cells(w)} {ack}{tail}", flush=True)
     paired = [r for r in rows if r.get("before") and r.get("window")]
     bad_before = sum(r["before"][2] >= 2 for r in paired)

@@ -266,6 +266,7 @@ class MissionService:
         if self.worker is not None:
             self.worker.poll()
             self.ap.navigator.poll_switch()
+        self.ap.navigator.prepare_release()
         for key, pending in list(self.checks.items()):
             if pending.check.done and self.checks.get(key) is pending:
                 del self.checks[key]

@@ -40,6 +40,7 @@ from pymavlink.dialects.v20 import common as mavlink
 # Loaded at start: controller.dfl loads scipy and its compiled kernels (~2.5 s measured here): too
 # long to happen inside a ground station's mission upload (the first DFL singularity check,
 # ``check_mission``, would pay it).
+import tailsitter_sitl.controller.csfl  # noqa: F401 (imported at a release: 3 ms in its step)
 import tailsitter_sitl.controller.dfl  # noqa: F401
 from tailsitter_sitl.controller.catalog import allocation_error
 from tailsitter_sitl.controller.flat import FlatOutput, SingularFlatMapError, flat_input, flat_state
@@ -253,6 +254,7 @@ class Navigator:
         self.submit_build: Any = None
         self._switch_build: SwitchBuild | None = None  # the one in the worker (the newest request)
         self._release_news: tuple | None = None  # (text, reference, kind) of a release not yet said
+        self._loiter_cache: tuple | None = None  # (launch jet, loiter) of a takeoff (_launch_loiter)
         self.params_changed()
 
     # -- state ----------------------------------------------------------------------------------
@@ -525,6 +527,7 @@ class Navigator:
         if armed:
             self.port.statustext(mavlink.MAV_SEVERITY_INFO, "Armed" + (
                 "" if self.in_mission or self.flight else ": on the launcher until Mission starts"))
+            self.prepare_release()  # (a takeoff may follow at once: before any tick)
         else:
             self.takeoff_requested = False
             self.port.statustext(mavlink.MAV_SEVERITY_WARNING if self.flight else mavlink.MAV_SEVERITY_INFO,
@@ -909,6 +912,31 @@ class Navigator:
                 return s0
         return jet_of_state(xi)
 
+    def _launch_loiter(self, xi: np.ndarray) -> object:
+        """The loiter a takeoff from ``xi`` flies: ``loiter_from`` the launch jet, kept for the next
+        release from the same jet (the same floats: built from the same numbers)."""
+        jet = self._launch_jet(xi)
+        key = np.concatenate([np.ravel(np.asarray(jet.p, dtype=float)),
+                              np.ravel(np.asarray(jet.psi, dtype=float))])
+        c = self._loiter_cache
+        if c is not None and np.array_equal(c[0], key):
+            return c[1]
+        loiter = loiter_from(jet, 0.0, self.airframe)
+        self._loiter_cache = (key, loiter)
+        return loiter
+
+    def prepare_release(self) -> None:
+        """Armed on the launcher in Hold: build the loiter a takeoff would fly now (at the arming, and
+        from the tick after a new launch state), not in the step that releases the vehicle: 4.5 ms
+        of its answer. The vehicle is not live yet, so a state answered late meanwhile costs no
+        flight step."""
+        if self.flight is not None or not self.armed or self.in_mission or self.last_xi is None:
+            return
+        try:
+            self._launch_loiter(self.last_xi)
+        except (MissionError, ValueError, ArithmeticError):
+            pass  # the takeoff's to report, if one comes
+
     def _release_reference(self, xi: np.ndarray) -> tuple[object, str] | None:
         """What the release flies: the mission (or path) in Mission mode, else a loiter."""
         if self.in_mission:
@@ -929,7 +957,7 @@ class Navigator:
                                      f"({dp:.1f} m, {dv:.1f} m/s from its start)")
             return joined, MISSION
         try:
-            return loiter_from(self._launch_jet(xi), 0.0, self.airframe), LOITER
+            return self._launch_loiter(xi), LOITER
         except MissionError as exc:
             self.port.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Takeoff: {exc}")
             self.set_armed(False)

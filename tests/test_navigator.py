@@ -451,3 +451,29 @@ def test_the_release_step_designs_no_gains_and_says_the_release_after_its_answer
         assert len(designed) == n + 2  # x/y and z chains, designed now
         rig.nav.params_changed()
         assert len(designed) == n + 2  # and once
+
+
+def test_a_takeoff_flies_the_loiter_built_on_the_launcher():
+    """Armed in Hold, the mission service's tick builds the loiter a takeoff would fly
+    (``Navigator.prepare_release``: 4.5 ms that were spent in the step that releases the vehicle);
+    the release then flies that very object, the same floats as one built in its step."""
+    from tailsitter_sitl.missions.flight import loiter_from
+
+    rig = Rig(controller="csfl", items=_items())
+    rig.step()  # on the launcher: the state is known
+    rig.nav.set_armed(True)  # builds it (a takeoff may follow before any tick)
+    built = rig.nav._loiter_cache[1]
+    rig.nav.prepare_release()  # from the tick: the same launch state, kept
+    assert rig.nav._loiter_cache[1] is built
+    assert rig.nav.takeoff(link_alive=True) is None
+    assert rig.step() is not None
+    f = rig.nav.flight
+    assert f.phase == LOITER and f.reference.current.ref is built
+    fresh = loiter_from(rig.nav._launch_jet(rig.nav.last_xi), 0.0, AF)
+    for t in (0.0, 1.3, 7.9):
+        a, b = built.sigma(t), fresh.sigma(t)
+        assert np.array_equal(a.p, b.p) and np.array_equal(a.psi, b.psi)
+    # another launch state (a plant restarted elsewhere): not the kept loiter
+    other = rig.nav.last_xi.copy()
+    other[0] += 50.0
+    assert rig.nav._launch_loiter(other) is not built

@@ -56,6 +56,19 @@ def _items(p: np.ndarray, v: np.ndarray, n: int, first_s: float, step_s: float) 
     return items
 
 
+def _hold_runs(t: np.ndarray, rtt: np.ndarray, at_least: int = 2) -> list[tuple[float, int]]:
+    """(flight time of its first step, length) of each run of at least ``at_least`` held inputs."""
+    out, run = [], 0
+    for k, missed in enumerate(np.append(np.isnan(rtt), False)):
+        if missed:
+            run += 1
+            continue
+        if run >= at_least:
+            out.append((round(float(t[k - run]), 3), run))
+        run = 0
+    return out
+
+
 def _longest_hold(rtt: np.ndarray) -> int:
     """The longest run of consecutive steps flown on a held input (rtt NaN: no answer by the tick)."""
     run = best = 0
@@ -134,7 +147,8 @@ def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
         held = int(np.isnan(before).sum())
         pytest.skip(f"the machine is too loaded for a real-time check: {held} of {len(before)} steps "
                     f"before the upload on a held input (longest {_longest_hold(before)}; from the upload "
-                    f"on: {int(np.isnan(window).sum())} of {len(window)}, longest {_longest_hold(window)})"
+                    f"on: {int(np.isnan(window).sum())} of {len(window)}, longest {_longest_hold(window)}; "
+                    f"runs of 2+ before it at t = {_hold_runs(log['t'][:k_count], before)[:5]} s)"
                     + ("" if failure is None else f"; the flight then failed: {failure}"))
     if failure is not None:
         raise failure
@@ -147,5 +161,6 @@ def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
           f"longest hold {_longest_hold(window)} step(s); whole flight: {len(rtt)} steps, "
           f"{int(np.isnan(rtt).sum())} held, longest {_longest_hold(rtt)}; rtt median "
           f"{np.nanmedian(rtt) * 1e6:.0f} us, p99 {np.nanpercentile(rtt, 99) * 1e6:.0f} us; "
-          f"superseded states {stats['hil'].get('superseded')}")
+          f"superseded states {stats['hil'].get('superseded')}; runs of 2+ held in the window at t = "
+          f"{_hold_runs(log['t'][k_count:], window)[:5]} s")
     assert _longest_hold(window) <= 1  # no gap longer than two control periods

@@ -10,8 +10,11 @@ step whose answer had not come by the next tick (``rtt`` NaN: the input held). T
 no two such steps in a row (no gap longer than two control periods) from the upload's
 MISSION_COUNT to a second after its MISSION_ACK, and that B is then flown from its item 0. No
 timing is asserted beyond the plant's own tick. A machine whose real-time loop already missed two
-ticks in a row before the upload gives no verdict: the test skips, saying so (and what failed, if
-anything did).
+ticks in a row before the upload, or single ticks so often that two in a row in the upload's window
+would come by chance (``CHANCE``), gives no verdict: the test skips, saying so (and what failed, if
+anything did). Measured (docs/performance.md, "The release step"): 26 of 26 runs passed on this
+machine, quiet (16) or beside one busy process (10); beside two busy processes the loop held
+0.2-2.3 % of its steps alone before any upload, and such runs give no verdict (6 of 6).
 """
 
 import math
@@ -32,6 +35,7 @@ from tailsitter_sitl.vehicle.geodesy import Home
 
 HOME = Home()
 RATE = 250.0
+CHANCE = 0.01  # expected runs of two held inputs in the window, from the rate before it: above, no verdict
 
 
 def _line(gcs: GroundStation, n: int, first_s: float, step_s: float = 1.0) -> tuple[list[MissionItem], tuple]:
@@ -78,15 +82,6 @@ def _longest_hold(rtt: np.ndarray) -> int:
     return best
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "issue 10 open: on 2026-12-18 (a new machine, load about 1), 16 runs one at a time: 9 passed, 2 "
-    "skipped (two held inputs in a row before the upload), 5 failed with mission B refused at its first "
-    "leg (T1 = 40.3 N from an unsettled start: fixed, missions.flight.mission_from, docs/missions.md); "
-    "24 runs since (B refused in none of the 22 whose output was kept): 14 passed (longest hold 1), 7 "
-    "skipped, 3 failed with a hold of 2-3 steps in the upload's window; in the last 10, paired, the "
-    "loop held 2+ inputs in a row before the upload in 3 runs and in its window in 1 (sign test on the "
-    "4 discordant runs: p = 0.63): no sign that the upload adds to the machine's own stalls, not shown "
-    "that it never does (docs/performance.md)"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     launch = path_items(get_path("ascending-turn"), HOME, 4)
     write_waypoints(tmp_path / "launch.waypoints", Mission(HOME, launch))
@@ -143,9 +138,14 @@ def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     rtt = log["rtt"]
     k_count = len(rtt) if t_count is None else max(0, len(rtt) - int((t_stop - t_count + 1.0) * RATE))
     window, before = rtt[k_count:], rtt[:k_count]
-    if _longest_hold(before) > 1:  # the real-time loop missed ticks before any upload: no verdict
-        held = int(np.isnan(before).sum())
-        pytest.skip(f"the machine is too loaded for a real-time check: {held} of {len(before)} steps "
+    held = int(np.isnan(before).sum())
+    # No verdict where the machine itself drops ticks: two in a row before any upload, or single ones
+    # so often that two in a row in the window would come by chance (for independent holds at the
+    # rate seen before, len(window) * rate^2 such runs are expected; above 1 %, a failure is chance)
+    chance = len(window) * (held / max(1, len(before))) ** 2
+    if _longest_hold(before) > 1 or chance > CHANCE:
+        pytest.skip(f"the machine is too loaded for a real-time check (two held in a row by chance: "
+                    f"{chance:.2g} expected): {held} of {len(before)} steps "
                     f"before the upload on a held input (longest {_longest_hold(before)}; from the upload "
                     f"on: {int(np.isnan(window).sum())} of {len(window)}, longest {_longest_hold(window)}; "
                     f"runs of 2+ before it at t = {_hold_runs(log['t'][:k_count], before)[:5]} s)"

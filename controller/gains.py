@@ -115,8 +115,8 @@ class DFLGains:
 def _paper(control_rate: float, q_xy: float, q_z: float, r: float, t_psi: float) -> DFLGains:
     """``DFLGains.paper``, memoised: the two DAREs took 2.5 ms warm and 10.8 ms in a controller's
     first flight, inside the step that releases the vehicle (3 held inputs at 250 Hz in real time;
-    the parameter check at boot designs the same gains, so the release now finds them). The arrays
-    are read-only, so the one instance can be shared."""
+    the navigator now designs them when its parameters are set, ``Navigator.params_changed``, and
+    the release finds them). The arrays are read-only, so the one instance can be shared."""
     dt = 1.0 / control_rate
     xy, z, psi = chain_lqr(q_xy, r, dt), chain_lqr(q_z, r, dt), critically_damped(t_psi, dt)
     for a in (xy, z, psi):

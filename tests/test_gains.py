@@ -69,3 +69,19 @@ def test_zero_order_hold_is_cont2discrete_to_the_bit(order: int, dt: float) -> N
     got = chain(order, dt)
     for g, w in zip(got, want):
         assert g.shape == w.shape and g.tobytes() == np.asarray(w).tobytes()
+
+
+def test_the_paper_design_is_made_once_and_shared_read_only():
+    """``DFLGains.paper`` keeps its designs (the controller designs its law's gains before the
+    release, which then finds them): the same object for the same rate and weights, whatever their
+    number type, its arrays read-only so that no law can change another's gains; other weights, or
+    another rate, another design."""
+    from tailsitter_sitl.controller.gains import DFLGains, chain_lqr
+
+    g = DFLGains.paper(250.0)
+    assert DFLGains.paper(250) is g and DFLGains.paper(250.0, q_xy=1e3) is g
+    assert not (g.xy.flags.writeable or g.z.flags.writeable or g.psi.flags.writeable)
+    with pytest.raises(ValueError):
+        g.xy[0] = 0.0
+    assert np.array_equal(g.xy, chain_lqr(1e3, 1.0, 1.0 / 250.0))
+    assert DFLGains.paper(250.0, q_xy=2e3) is not g and DFLGains.paper(500.0) is not g

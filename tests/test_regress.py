@@ -184,13 +184,15 @@ def test_update_then_breach(tmp_path):
 
 
 def test_failure_to_fly_is_a_junit_error(tmp_path):
+    # 10 s of flight in 0.05 s would need 200x real time (the compute alone runs at about 75x);
+    # with 0.5 s the case passed in a fresh-clone suite of 2026-12-18 (0.7 s from its start)
     junit = tmp_path / "junit.xml"
-    r = _run("take-off", "--controllers", "csfl", "--timeout", "0.5", "--junit", str(junit),
+    r = _run("take-off", "--controllers", "csfl", "--timeout", "0.05", "--junit", str(junit),
              "--log-dir", str(tmp_path))
-    assert r.returncode == 1
+    assert r.returncode == 1, r.stderr
     assert "wall-time timeout" in r.stderr
     err = ET.parse(junit).getroot().find("testsuite/testcase/error")
-    assert err is not None and "0.5 s wall-time timeout" in err.get("message")
+    assert err is not None and "0.05 s wall-time timeout" in err.get("message")
 
 
 def test_missing_bounds_fail(tmp_path):

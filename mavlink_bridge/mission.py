@@ -266,7 +266,6 @@ class MissionService:
         if self.worker is not None:
             self.worker.poll()
             self.ap.navigator.poll_switch()
-        self.ap.navigator.prepare_release()
         for key, pending in list(self.checks.items()):
             if pending.check.done and self.checks.get(key) is pending:
                 del self.checks[key]
@@ -292,6 +291,7 @@ class MissionService:
 
     def tick(self, now: float) -> None:
         self._tick_checks()
+        self.ap.navigator.prepare_release()  # (a takeoff's loiter, off the critical path)
         for key, up in list(self.uploads.items()):
             if now < up.deadline:
                 continue

@@ -61,26 +61,27 @@ def _items(p: np.ndarray, v: np.ndarray, n: int, first_s: float, step_s: float) 
     return items
 
 
-def _hold_runs(t: np.ndarray, rtt: np.ndarray, at_least: int = 2) -> list[tuple[float, int]]:
-    """(flight time of its first step, length) of each run of at least ``at_least`` held inputs."""
+def _runs(rtt: np.ndarray) -> list[tuple[int, int]]:
+    """(index of its first step, length) of each run of consecutive steps flown on a held input
+    (rtt NaN: no answer by the tick)."""
     out, run = [], 0
     for k, missed in enumerate(np.append(np.isnan(rtt), False)):
         if missed:
             run += 1
-            continue
-        if run >= at_least:
-            out.append((round(float(t[k - run]), 3), run))
-        run = 0
+        elif run:
+            out.append((k - run, run))
+            run = 0
     return out
 
 
+def _hold_runs(t: np.ndarray, rtt: np.ndarray, at_least: int = 2) -> list[tuple[float, int]]:
+    """(flight time of its first step, length) of each run of at least ``at_least`` held inputs."""
+    return [(round(float(t[k]), 3), n) for k, n in _runs(rtt) if n >= at_least]
+
+
 def _longest_hold(rtt: np.ndarray) -> int:
-    """The longest run of consecutive steps flown on a held input (rtt NaN: no answer by the tick)."""
-    run = best = 0
-    for missed in np.isnan(rtt):
-        run = run + 1 if missed else 0
-        best = max(best, run)
-    return best
+    """The longest run of consecutive steps flown on a held input."""
+    return max((n for _, n in _runs(rtt)), default=0)
 
 
 @pytest.mark.xfail(strict=False, reason=(

@@ -110,15 +110,15 @@ class CruiseSpline:
 
     def sigma(self, t: float) -> FlatOutput:
         p = self.pos.derivs(t, 4)
-        v, a, j = p[1], p[2], p[3]
-        n = v[0] ** 2 + v[1] ** 2
-        c = v[0] * a[1] - v[1] * a[0]
-        dc = v[0] * j[1] - v[1] * j[0]
-        dn = 2.0 * (v[0] * a[0] + v[1] * a[1])
+        (vx, vy), (ax, ay), (jx, jy) = p[1:4, 0:2].tolist()  # (Python floats: a third of the time)
+        n = vx * vx + vy * vy
+        c = vx * ay - vy * ax
+        dc = vx * jy - vy * jx
+        dn = 2.0 * (vx * ax + vy * ay)
         i = min(max(int(round((t - self.t0) / PSI_TABLE_DT)), 0), len(self._ts) - 1)
         base = float(self._psi[i])
-        psi = base + wrap_angle(self._heading(v) - base)
-        return FlatOutput(p, np.array([psi, c / n, (dc * n - c * dn) / n**2]))
+        psi = base + wrap_angle(math.atan2(vy, vx) - base)
+        return FlatOutput(p, np.array([psi, c / n, (dc * n - c * dn) / (n * n)]))
 
 
 class HeldLine:

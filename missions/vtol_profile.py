@@ -11,6 +11,7 @@ the last speed is held for ever (a descent continues below the ground: the conta
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,8 @@ from numpy.polynomial import polynomial as P
 
 REST_TO_REST = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
 _S_INT = P.polyint(REST_TO_REST)  # S(u) = int_0^u s; S(1) = 1/2 (s is symmetric about u = 1/2)
+DEGREE = len(_S_INT) - 1  # x is of degree 10 in u on a phase (its derivatives of lower degrees)
+_POWERS = np.arange(DEGREE + 1, dtype=float)
 _DERIVS = [REST_TO_REST]
 for _ in range(4):
     _DERIVS.append(P.polyder(_DERIVS[-1]))
@@ -54,50 +57,60 @@ class LineProfile:
         self.duration = self.t_end - t0
         self.length = float(self.offsets[-1])
         self._coef = [self._phase_coef(ph, float(off)) for ph, off in zip(phases, self.offsets[:-1])]
+        self._pcoef = []  # per phase, [k, axis, power]: the direction times x^(k)'s (+ the start in p)
+        for c in self._coef:
+            pc = c[:, None, :] * self.direction[None, :, None]
+            pc[0, :, 0] += self.start
+            self._pcoef.append(np.ascontiguousarray(pc))
+        self._start_list = self.starts.tolist()  # (bisect on floats: cheaper than searchsorted)
+        self._dur_list = [ph.duration for ph in phases]
 
     def end_point(self) -> np.ndarray:
         return self.start + self.length * self.direction
 
     def x_derivs(self, t: float) -> np.ndarray:
         """x and its first 4 derivatives at t."""
-        out = np.zeros(5)
         if t >= self.t_end:
+            out = np.zeros(5)
             out[0] = self.length + self.phases[-1].v1 * (t - self.t_end)
             out[1] = self.phases[-1].v1
             return out
-        i = max(0, int(np.searchsorted(self.starts, t, side="right")) - 1)
-        u = (t - self.starts[i]) / self.phases[i].duration
-        for k, coef in enumerate(self._coef[i]):  # Horner on the precomputed coefficients of x^(k)(u)
-            acc = 0.0
-            for c in coef:
-                acc = acc * u + c
-            out[k] = acc
-        return out
+        i = self._phase(t)
+        return self._coef[i] @ self._powers(t, i)
+
+    def _phase(self, t: float) -> int:
+        return max(0, bisect_right(self._start_list, t) - 1)
+
+    def _powers(self, t: float, i: int) -> np.ndarray:
+        """u^0 .. u^DEGREE on phase i (u = (t - t_i) / T_i)."""
+        return ((t - self._start_list[i]) / self._dur_list[i]) ** _POWERS
 
     @staticmethod
-    def _phase_coef(ph: SpeedPhase, offset: float) -> list[list[float]]:
-        """Coefficients (highest power first) of x and its first 4 derivatives as polynomials in u
-        on one phase: x = offset + v0 T u + (v1 - v0) T S(u), x^(k+1) = v0 [k = 0] + (v1 - v0)
-        s^(k)(u) / T^k."""
+    def _phase_coef(ph: SpeedPhase, offset: float) -> np.ndarray:
+        """Coefficients (lowest power first, shape (5, DEGREE + 1)) of x and its first 4
+        derivatives as polynomials in u on one phase: x = offset + v0 T u + (v1 - v0) T S(u),
+        x^(k+1) = v0 [k = 0] + (v1 - v0) s^(k)(u) / T^k."""
         T, dv = ph.duration, ph.v1 - ph.v0
+        out = np.zeros((5, DEGREE + 1))
         x = dv * T * _S_INT
         x[0] += offset
         x[1] += ph.v0 * T
-        out = [x]
+        out[0, :len(x)] = x
         for k in range(4):
             c = dv * _DERIVS[k] / T**k
-            if k == 0:
-                c = c.copy()
-                c[0] += ph.v0
-            out.append(c)
-        return [[float(v) for v in c[::-1]] for c in out]
+            out[k + 1, :len(c)] = c
+        out[1, 0] += ph.v0
+        return out
 
     def p_derivs(self, t: float) -> np.ndarray:
-        """p, p', .., p'''' at t, shape (5, 3)."""
-        x = self.x_derivs(t)
-        p = np.outer(x, self.direction)
-        p[0] += self.start
-        return p
+        """p, p', .., p'''' at t, shape (5, 3): phase i's (5, 3, DEGREE + 1) coefficients (the
+        direction and the start folded in) times the powers of u, one product."""
+        if t >= self.t_end:
+            p = np.outer(self.x_derivs(t), self.direction)
+            p[0] += self.start
+            return p
+        i = self._phase(t)
+        return self._pcoef[i] @ self._powers(t, i)
 
 
 def ramp(v0: float, v1: float, accel: float) -> SpeedPhase:

@@ -552,9 +552,9 @@ def early_fork_server(log_dir: Path) -> Zygote | None:
 
 def run(cases: list[Case], settings: Settings, jobs: int = 1,
         on_result: Callable[[Result], None] | None = None, server: Zygote | None = None) -> list[Result]:
-    """Fly every case (``jobs`` at a time); results in the order of ``cases``. ``server``: a fork
-    server already started (``early_fork_server``; the caller closes it), else one is made here
-    (with ``settings.fork_server``)."""
+    """Fly every case (``jobs`` at a time: the longest first, ``longest_first``); results in the order
+    of ``cases``. ``server``: a fork server already started (``early_fork_server``; the caller closes
+    it), else one is made here (with ``settings.fork_server``)."""
     from tailsitter_sitl.vehicle.jit import cache_warm
     from tailsitter_sitl.warmup import warm
 
@@ -584,8 +584,16 @@ def run(cases: list[Case], settings: Settings, jobs: int = 1,
 
         if jobs <= 1:
             return [one(c) for c in cases]
+        order = longest_first(cases, settings.control_rate)
         with ThreadPoolExecutor(max_workers=jobs) as pool:
-            return list(pool.map(one, cases))
+            flown = dict(zip(order, pool.map(one, [cases[i] for i in order])))
+        return [flown[i] for i in range(len(cases))]
+
+
+def longest_first(cases: list[Case], rate: float) -> list[int]:
+    """The cases' indices, the longest flight (most control steps) first, ties in their order: the
+    longest-processing-time rule, so that ``--jobs N`` does not end on one long flight alone."""
+    return sorted(range(len(cases)), key=lambda i: -mission_steps(cases[i].mission.reference, rate))
 
 
 # -- reports ---------------------------------------------------------------------------------------

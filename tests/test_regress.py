@@ -21,7 +21,18 @@ import pytest
 from tailsitter_sitl.controller.registry import ALLOCATION, make_controller
 from tailsitter_sitl.missions.plan_io import read_mission
 from tailsitter_sitl.missions.reference import build_reference
-from tailsitter_sitl.regress import DEFAULT_BOUNDS, FILES_DIR, METRICS, bound_from, load_bounds
+from tailsitter_sitl.regress import (
+    DEFAULT_BOUNDS,
+    FILES_DIR,
+    METRICS,
+    bound_from,
+    load_bounds,
+    load_mission,
+    longest_first,
+    mission_steps,
+    plan_cases,
+    resolve_mission,
+)
 from tailsitter_sitl.rig import tailsitter
 from tailsitter_sitl.simulate import simulate
 from tailsitter_sitl.vehicle.airframe import load_airframe
@@ -143,6 +154,20 @@ def test_checked_in_bounds_cover_table_iii():
         for c in ctrls:
             for m in METRICS:  # derived as documented: measured x 3, rounded up to 2 digits
                 assert entry[c][m] == bound_from(entry[c]["measured"][m], 3.0)
+
+
+def test_jobs_fly_the_longest_first():
+    """--jobs N starts the cases with the most control steps first (the VTOL hop's 110 s before the
+    turns' 10 s), ties in the given order; --jobs 1 keeps the given order."""
+    af = load_airframe(None)
+    missions = [load_mission(resolve_mission(k), af) for k in ("take-off", "vtol-hop", "landing")]
+    cases = plan_cases(missions, None, load_bounds(DEFAULT_BOUNDS))
+    steps = [mission_steps(c.mission.reference, RATE) for c in cases]
+    order = longest_first(cases, RATE)
+    assert [cases[i].mission.key for i in order[:2]] == ["vtol-hop", "vtol-hop"], order
+    assert [steps[i] for i in order] == sorted(steps, reverse=True)
+    ties = [i for i in order if cases[i].mission.key != "vtol-hop" and steps[i] == steps[order[2]]]
+    assert ties == sorted(ties)  # stable among equals
 
 
 def test_bound_rounding():

@@ -77,6 +77,21 @@ def test_continuous_to_p4_and_psi2_across_each_phase_boundary(k):
     np.testing.assert_allclose(a.psi, b.psi, atol=1e-6)
 
 
+@pytest.mark.parametrize("name", PHASES)
+def test_each_derivative_is_the_rate_of_the_one_before(name):
+    """Inside each phase, p^(k+1) and psi^(k+1) are the time derivatives of p^(k) and psi^(k):
+    central differences of the reference's own values, at 40 times in the phase."""
+    ph = next(ph for ph in REF.phases if ph.name == name)
+    h = 1e-4
+    for t in np.linspace(ph.t0, ph.t1, 42)[1:-1]:
+        lo, hi, mid = REF.sigma(float(t) - h), REF.sigma(float(t) + h), REF.sigma(float(t))
+        scale_p = 1.0 + np.abs(mid.p[1:]).max(axis=1, keepdims=True)
+        np.testing.assert_allclose((hi.p[:-1] - lo.p[:-1]) / (2 * h) / scale_p, mid.p[1:] / scale_p,
+                                   atol=1e-5, err_msg=f"{name}, t = {t}")
+        np.testing.assert_allclose((hi.psi[:-1] - lo.psi[:-1]) / (2 * h), mid.psi[1:], atol=1e-5,
+                                   err_msg=f"{name}, t = {t}")
+
+
 def test_feasible_and_the_inverses_singular_sets():
     """Thrust and elevons within the airframe's limits; theta < 0 throughout (the Theta-inverse is
     singular only at theta = 0), hover at both ends (the Psi-inverse is singular there)."""

@@ -48,9 +48,14 @@ class Target:
     t: float  # when the reference reaches it (s of flight)
     point: np.ndarray | None  # None: no position (a DO item, the home item)
     radius: float
+    _xyz: tuple[float, ...] | None = field(init=False, repr=False, compare=False)  # point, as floats
 
-    def distance(self, p: np.ndarray) -> float:
-        return math.inf if self.point is None else float(np.linalg.norm(p - self.point))
+    def __post_init__(self) -> None:
+        self._xyz = None if self.point is None else tuple(float(v) for v in self.point)
+
+    def distance(self, p: tuple[float, ...] | np.ndarray) -> float:
+        """|p - point| (inf without a point): Python floats, a step's few targets in microseconds."""
+        return math.inf if self._xyz is None else math.dist(tuple(p), self._xyz)
 
 
 def acceptance_radius(item: MissionItem, default: float) -> float:
@@ -121,6 +126,7 @@ class Progress:
     def update(self, t: float, p: np.ndarray) -> list[Event]:
         """Resolve what the measured position ``p`` at flight time ``t`` reaches; the events."""
         events: list[Event] = []
+        q = tuple(np.asarray(p, dtype=float).tolist())
         while not self.done:
             tg = self.targets[self.index]
             if tg.point is None:
@@ -128,11 +134,11 @@ class Progress:
                     break
                 events.append(self._reach(tg, math.nan, t))
                 continue
-            hit = self._first_within(t, p)
+            hit = self._first_within(t, q)
             if hit is None:
                 if t > tg.t + self.lookahead and self._late_told != self.index:
                     self._late_told = self.index
-                    events.append(Event("late", tg.seq, tg.distance(p), tg.radius, t))
+                    events.append(Event("late", tg.seq, tg.distance(q), tg.radius, t))
                 break
             while self.index < hit:  # passed over: a position missed, a DO item done on the way
                 skip = self.targets[self.index]
@@ -141,9 +147,9 @@ class Progress:
                     continue
                 self.missed.append(skip.seq)
                 self.index += 1
-                events.append(Event("missed", skip.seq, skip.distance(p), skip.radius, t,
+                events.append(Event("missed", skip.seq, skip.distance(q), skip.radius, t,
                                     self.targets[hit].seq))
-            events.append(self._reach(self.targets[hit], self.targets[hit].distance(p), t))
+            events.append(self._reach(self.targets[hit], self.targets[hit].distance(q), t))
         return events
 
     def _reach(self, tg: Target, d: float, t: float) -> Event:
@@ -151,7 +157,7 @@ class Progress:
         self.reached.append(tg.seq)
         return Event("reached", tg.seq, d, tg.radius, t)
 
-    def _first_within(self, t: float, p: np.ndarray) -> int | None:
+    def _first_within(self, t: float, p: tuple[float, ...]) -> int | None:
         """The first target from the current one on, among those whose time is within
         ``lookahead`` s of t (a loiter's exit point is passed on every turn before its time), whose
         radius holds ``p``."""

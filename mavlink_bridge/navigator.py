@@ -169,6 +169,23 @@ class SwitchBuild:
     done: bool = False
 
 
+@dataclass
+class LoiterBuild:
+    """The loiter a takeoff from the launch jet ``jet`` would fly, built off the loop (the check
+    worker: ``loiter_from`` took 10 ms of the loop at the arming, two held inputs in real time);
+    ``Navigator.prepare_release`` submits it and keeps the result. ``key``: the jet's floats."""
+
+    key: np.ndarray
+    jet: FlatOutput
+    ref: object | None = None  # the loiter (the worker's result fields, as MissionCheck's)
+    join: object | None = None
+    error: Exception | None = None
+    wall: float = 0.0
+    path_points: tuple | None = None
+    targets: list | None = None
+    done: bool = False
+
+
 SWITCH_TRIES = 4  # real time: builds of one switch that may fall behind the flight before it is given up
 
 
@@ -255,6 +272,7 @@ class Navigator:
         self._switch_build: SwitchBuild | None = None  # the one in the worker (the newest request)
         self._release_news: tuple | None = None  # (text, reference, kind) of a release not yet said
         self._loiter_cache: tuple | None = None  # (launch jet, loiter) of a takeoff (_launch_loiter)
+        self._loiter_build: LoiterBuild | None = None  # the one in the worker (prepare_release)
         self.params_changed()
 
     # -- state ----------------------------------------------------------------------------------
@@ -373,10 +391,13 @@ class Navigator:
         pace = f.t / elapsed if elapsed > 1.0 and f.t > 0 else 1.0
         return 1.5 * (BUILD_S0 + self._build_per_item * n_items) * pace + 0.25
 
-    def run_check(self, check: MissionCheck | SwitchBuild) -> None:
+    def run_check(self, check: MissionCheck | SwitchBuild | LoiterBuild) -> None:
         """Build and check (any thread: it reads only ``check``, the airframe and home)."""
         if isinstance(check, SwitchBuild):
             self._run_switch_build(check)
+            return
+        if isinstance(check, LoiterBuild):
+            self._run_loiter_build(check)
             return
         wall = time.monotonic()
         try:
@@ -912,12 +933,18 @@ class Navigator:
                 return s0
         return jet_of_state(xi)
 
+    @staticmethod
+    def _jet_key(jet: FlatOutput) -> np.ndarray:
+        return np.concatenate([np.ravel(np.asarray(jet.p, dtype=float)),
+                               np.ravel(np.asarray(jet.psi, dtype=float))])
+
     def _launch_loiter(self, xi: np.ndarray) -> object:
         """The loiter a takeoff from ``xi`` flies: ``loiter_from`` the launch jet, kept for the next
-        release from the same jet (the same floats: built from the same numbers)."""
+        release from the same jet (the same floats: built from the same numbers): the one the check
+        worker built when it is back (``prepare_release``), else built here."""
         jet = self._launch_jet(xi)
-        key = np.concatenate([np.ravel(np.asarray(jet.p, dtype=float)),
-                              np.ravel(np.asarray(jet.psi, dtype=float))])
+        key = self._jet_key(jet)
+        self._take_loiter_build()
         c = self._loiter_cache
         if c is not None and np.array_equal(c[0], key):
             return c[1]
@@ -925,15 +952,44 @@ class Navigator:
         self._loiter_cache = (key, loiter)
         return loiter
 
+    def _take_loiter_build(self) -> None:
+        """Keep the worker's loiter once it is back (an error: the takeoff builds it, and says why)."""
+        job = self._loiter_build
+        if job is None or not job.done:
+            return
+        self._loiter_build = None
+        if job.error is None and job.ref is not None:
+            self._loiter_cache = (job.key, job.ref)
+
+    def _run_loiter_build(self, job: LoiterBuild) -> None:
+        """In the worker: the takeoff's loiter from the launch jet."""
+        wall = time.monotonic()
+        try:
+            job.ref = loiter_from(job.jet, 0.0, self.airframe)
+        except Exception as exc:  # noqa: BLE001 - the takeoff builds it again and reports it
+            job.error = exc
+        job.wall = time.monotonic() - wall
+        job.done = True
+
     def prepare_release(self) -> None:
-        """Armed on the launcher in Hold: build the loiter a takeoff would fly now (at the arming, and
-        from the tick after a new launch state), not in the step that releases the vehicle: 4.5 ms
-        of its answer. The vehicle is not live yet, so a state answered late meanwhile costs no
-        flight step."""
+        """Armed on the launcher in Hold: have the loiter a takeoff would fly built before the
+        takeoff (at the arming, and from the tick after a new launch state), not in the step that
+        releases the vehicle (4.5-10 ms of its answer). With a check worker it is built there, the
+        loop answering the plant meanwhile; without one, here (the vehicle is not live yet)."""
+        self._take_loiter_build()
         if self.flight is not None or not self.armed or self.in_mission or self.last_xi is None:
             return
         try:
-            self._launch_loiter(self.last_xi)
+            if self.submit_build is None:
+                self._launch_loiter(self.last_xi)
+                return
+            jet = self._launch_jet(self.last_xi)
+            key = self._jet_key(jet)
+            kept = [k for k in (self._loiter_cache, self._loiter_build) if k is not None]
+            if any(np.array_equal(k[0] if isinstance(k, tuple) else k.key, key) for k in kept):
+                return  # built, or being built, for this launch state
+            self._loiter_build = LoiterBuild(key, jet)
+            self.submit_build(self._loiter_build)
         except (MissionError, ValueError, ArithmeticError):
             pass  # the takeoff's to report, if one comes
 

@@ -48,10 +48,13 @@ class StepLog:
 
     def mirror(self, path: Path | str, metadata: dict[str, str] | None = None,
                vehicle: Vehicle | None = None) -> None:
-        """Also write the rows to ``path`` as an MCAP flight log, every ``MIRROR_S`` s of flight."""
+        """Also write the rows to ``path`` as an MCAP flight log, every ``MIRROR_S`` s of flight. Its
+        writer process is forked now, before the flight: forked at the first hand-off (0.5 s into
+        the flight) it stalled a real-time plant for 11.5 ms, four inputs held in a row."""
         from tailsitter_sitl.flightlog import FlightLog
 
         self._mirror = FlightLog(path, metadata=metadata, vehicle=vehicle)
+        self._mirror.start()
 
     def _to_mirror(self) -> None:
         if self._mirror is not None and self._n_buf > self._mirrored:

@@ -453,6 +453,56 @@ def test_the_release_step_designs_no_gains_and_says_the_release_after_its_answer
         assert len(designed) == n + 2  # and once
 
 
+def test_with_a_check_worker_the_takeoff_loiter_is_built_there():
+    """With the check worker (a real forked process), the arming hands the takeoff's loiter to it
+    (``LoiterBuild``): this process never runs ``loiter_from`` (10 ms of the loop at the arming, two
+    held inputs in real time); the takeoff then flies the worker's loiter, the same floats as one
+    built here."""
+    import time
+
+    from tailsitter_sitl.mavlink_bridge import navigator as nav_mod
+    from tailsitter_sitl.mavlink_bridge.check_worker import CheckWorker
+    from tailsitter_sitl.missions.flight import loiter_from
+
+    rig = Rig(controller="csfl", items=_items())
+    rig.step()  # on the launcher: the state is known
+    here: list[int] = []
+    real = nav_mod.loiter_from
+
+    def counted(*a, **k):
+        here.append(1)  # (in the worker's memory, after its fork, for the worker's calls)
+        return real(*a, **k)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(nav_mod, "loiter_from", counted)
+        worker = CheckWorker(rig.nav.run_check)
+        try:
+            rig.nav.submit_build = worker.submit
+            rig.nav.set_armed(True)
+            job = rig.nav._loiter_build
+            assert job is not None and rig.nav._loiter_cache is None
+            rig.nav.prepare_release()  # a tick meanwhile: the same launch state, not submitted again
+            assert rig.nav._loiter_build is job and len(worker.pending) == 1
+            until = time.monotonic() + 60.0
+            while not job.done and time.monotonic() < until:
+                worker.poll()
+                time.sleep(0.005)
+            assert job.done and job.error is None, job.error
+            rig.nav.prepare_release()  # the tick after it came back keeps it
+            assert rig.nav._loiter_cache is not None and rig.nav._loiter_cache[1] is job.ref
+            assert rig.nav.takeoff(link_alive=True) is None
+            assert rig.step() is not None
+        finally:
+            worker.close()
+    assert here == []  # never built in this process
+    f = rig.nav.flight
+    assert f.phase == LOITER and f.reference.current.ref is job.ref
+    fresh = loiter_from(rig.nav._launch_jet(rig.nav.last_xi), 0.0, AF)
+    for t in (0.0, 1.3, 7.9):
+        a, b = job.ref.sigma(t), fresh.sigma(t)
+        assert np.array_equal(a.p, b.p) and np.array_equal(a.psi, b.psi)
+
+
 def test_a_takeoff_flies_the_loiter_built_on_the_launcher():
     """Armed in Hold, the mission service's tick builds the loiter a takeoff would fly
     (``Navigator.prepare_release``: 4.5 ms that were spent in the step that releases the vehicle);

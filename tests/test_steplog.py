@@ -57,3 +57,27 @@ def test_memory_does_not_grow_with_the_flight(tmp_path):
     assert held < 200_000  # a few kB of bookkeeping; the rows are on disk
     assert log.rows == 20000
     log.close()
+
+
+def test_the_mcap_mirror_forks_its_writer_before_the_flight(tmp_path, monkeypatch):
+    """``mirror`` forks the MCAP writer process at once: a hand-off in flight forks nothing (forked at
+    the first one, 0.5 s into a flight, it stalled a real-time plant 11.5 ms: four held inputs)."""
+    import os
+
+    from tailsitter_sitl.flightlog import iter_log
+
+    log = StepLog(tmp_path)
+    log.mirror(tmp_path / "plant.mcap")
+
+    def no_fork() -> int:
+        raise AssertionError("forked in flight")
+
+    monkeypatch.setattr(os, "fork", no_fork)
+    xi, u = np.arange(12.0), np.arange(4.0)
+    for k in range(400):  # 1.6 s at 250 Hz: three hand-offs
+        log.append(k * 0.004, xi, u, 1e-4)
+    monkeypatch.undo()
+    log.write_npz(tmp_path / "plant.npz")
+    log.close()
+    states = [m for m in iter_log(tmp_path / "plant.mcap") if m.topic == "/state"]
+    assert len(states) == 400 and states[-1].data["t"] == 399 * 0.004

@@ -177,6 +177,7 @@ class LoiterBuild:
 
     key: np.ndarray
     jet: FlatOutput
+    submitted: float = 0.0  # time.monotonic() when it went to the worker
     ref: object | None = None  # the loiter (the worker's result fields, as MissionCheck's)
     join: object | None = None
     error: Exception | None = None
@@ -186,6 +187,7 @@ class LoiterBuild:
     done: bool = False
 
 
+LOITER_WAIT_S = 2.0  # s of wall time a takeoff waits on the launcher for the worker's loiter (then: here)
 SWITCH_TRIES = 4  # real time: builds of one switch that may fall behind the flight before it is given up
 
 
@@ -952,6 +954,20 @@ class Navigator:
         self._loiter_cache = (key, loiter)
         return loiter
 
+    def _loiter_pending(self, xi: np.ndarray) -> bool:
+        """Whether the check worker is still building the loiter of this launch state (for at most
+        LOITER_WAIT_S): the takeoff then waits on the launcher for it (the plant's states answered,
+        idle, no flight step lost) rather than build it in the release step, 6 ms before its answer
+        (a held input in flight, real time)."""
+        self._take_loiter_build()
+        job = self._loiter_build
+        if job is None or time.monotonic() > job.submitted + LOITER_WAIT_S:
+            return False
+        try:
+            return bool(np.array_equal(job.key, self._jet_key(self._launch_jet(xi))))
+        except (ValueError, ArithmeticError):
+            return False
+
     def _take_loiter_build(self) -> None:
         """Keep the worker's loiter once it is back (an error: the takeoff builds it, and says why)."""
         job = self._loiter_build
@@ -988,7 +1004,7 @@ class Navigator:
             kept = [k for k in (self._loiter_cache, self._loiter_build) if k is not None]
             if any(np.array_equal(k[0] if isinstance(k, tuple) else k.key, key) for k in kept):
                 return  # built, or being built, for this launch state
-            self._loiter_build = LoiterBuild(key, jet)
+            self._loiter_build = LoiterBuild(key, jet, submitted=time.monotonic())
             self.submit_build(self._loiter_build)
         except (MissionError, ValueError, ArithmeticError):
             pass  # the takeoff's to report, if one comes
@@ -1012,6 +1028,8 @@ class Navigator:
                 self.port.statustext(mavlink.MAV_SEVERITY_INFO, f"Joining the mission from the launch state "
                                      f"({dp:.1f} m, {dv:.1f} m/s from its start)")
             return joined, MISSION
+        if self._loiter_pending(xi):
+            return None  # on the launcher a moment more (a takeoff right after the arming)
         try:
             return self._launch_loiter(xi), LOITER
         except MissionError as exc:

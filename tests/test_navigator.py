@@ -456,8 +456,8 @@ def test_the_release_step_designs_no_gains_and_says_the_release_after_its_answer
 def test_with_a_check_worker_the_takeoff_loiter_is_built_there():
     """With the check worker (a real forked process), the arming hands the takeoff's loiter to it
     (``LoiterBuild``): this process never runs ``loiter_from`` (10 ms of the loop at the arming, two
-    held inputs in real time); the takeoff then flies the worker's loiter, the same floats as one
-    built here."""
+    held inputs in real time); a takeoff before it is back waits on the launcher, then flies the
+    worker's loiter, the same floats as one built here."""
     import time
 
     from tailsitter_sitl.mavlink_bridge import navigator as nav_mod
@@ -483,15 +483,15 @@ def test_with_a_check_worker_the_takeoff_loiter_is_built_there():
             assert job is not None and rig.nav._loiter_cache is None
             rig.nav.prepare_release()  # a tick meanwhile: the same launch state, not submitted again
             assert rig.nav._loiter_build is job and len(worker.pending) == 1
+            # a takeoff at once: it waits on the launcher for the worker (no build in its step)
+            assert rig.nav.takeoff(link_alive=True) is None
+            assert rig.step(3) is None and rig.nav.flight is None
             until = time.monotonic() + 60.0
             while not job.done and time.monotonic() < until:
                 worker.poll()
                 time.sleep(0.005)
             assert job.done and job.error is None, job.error
-            rig.nav.prepare_release()  # the tick after it came back keeps it
-            assert rig.nav._loiter_cache is not None and rig.nav._loiter_cache[1] is job.ref
-            assert rig.nav.takeoff(link_alive=True) is None
-            assert rig.step() is not None
+            assert rig.step() is not None  # released the step after it came back
         finally:
             worker.close()
     assert here == []  # never built in this process

@@ -273,6 +273,7 @@ class Navigator:
         self.submit_build: Any = None
         self._switch_build: SwitchBuild | None = None  # the one in the worker (the newest request)
         self._release_news: tuple | None = None  # (text, reference, kind) of a release not yet said
+        self._release_path: tuple | None = None  # (reference, t0, kind): its /paths line, the next step
         self._loiter_cache: tuple | None = None  # (launch jet, loiter) of a takeoff (_launch_loiter)
         self._loiter_build: LoiterBuild | None = None  # the one in the worker (prepare_release)
         self.params_changed()
@@ -1069,15 +1070,19 @@ class Navigator:
         return self.flight
 
     def _announce_release(self) -> None:
-        """The release's STATUSTEXT, its path on /paths (sampled here when the check did not: 1-2 ms)
-        and MISSION_CURRENT, once the release step's input has left (``finish_step``)."""
+        """The release's STATUSTEXT and MISSION_CURRENT once the release step's input has left
+        (``finish_step``), and its path on /paths one step later (sampled here when the check did
+        not: 2 ms, which after the release step's own 5.8 ms delayed the next answer past its tick)."""
+        path, self._release_path = self._release_path, None
+        if path is not None:
+            self._log_path(*path)
         news, self._release_news = self._release_news, None
         if news is None:
             return
         text, ref, kind = news
         self.port.statustext(mavlink.MAV_SEVERITY_INFO, text)
-        self._log_path(ref, 0.0, kind)
         self.send_mission_current()
+        self._release_path = (ref, 0.0, kind)
 
     def _planned_reach_times(self, ref: object, kind: str, duration: float) -> list[tuple[int, float]]:
         """(seq, t) of each item: the mission reference's waypoint times, or for an analytic path

@@ -415,7 +415,8 @@ def test_the_release_step_designs_no_gains_and_says_the_release_after_its_answer
     (two DAREs: 2.5 ms warm, 10.8 ms in a controller's first flight) were designed inside it, and
     its path sampled and its STATUSTEXT sent before the answer: 13-17 ms, 3 held inputs in real time
     at 250 Hz. The gains are now designed with the parameters (``Navigator.params_changed``,
-    memoised: ``DFLGains.paper``), and the release is said by ``finish_step``, after the answer."""
+    memoised: ``DFLGains.paper``), and the release is said by ``finish_step``, after the answer,
+    its path after the next step's."""
     import tailsitter_sitl.controller.gains as gains
 
     gains._paper.cache_clear()  # (designed by the tests before: the navigator must design them itself)
@@ -440,8 +441,12 @@ def test_the_release_step_designs_no_gains_and_says_the_release_after_its_answer
         rig.nav.finish_step()
     texts = rig.port.texts()
     assert len(texts) == 1 and texts[0].startswith("Released from the launcher: psi-dfl-rim, ")
-    assert rig.log.paths == ["reference"]
     assert ("current", 1, 4, ml.MISSION_STATE_ACTIVE, 1) in rig.port.events
+    assert rig.log.paths == []  # its path (2 ms to sample) after the next step's answer
+    rig.usec += PERIOD_US
+    assert rig.nav.compute(rig.usec, rig.state()) is not None and rig.log.paths == []
+    rig.nav.finish_step()
+    assert rig.log.paths == ["reference"]
     # a tunable set from the ground designs its gains when it is set, not at the next release
     n = len(designed)
     with pytest.MonkeyPatch.context() as mp:

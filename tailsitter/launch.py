@@ -441,7 +441,8 @@ def _print_summary(s: dict) -> None:
         print(f"loop: {pl['steps_per_s']:.0f} steps/s ({pl['realtime_factor']:.1f}x real time), "
               f"HIL round trip median {pl['rtt_median_us']:.0f} µs, p99 {pl['rtt_p99_us']:.0f} µs")
     c = (s.get("controller") or {}).get("hil", {})
-    print(f"link: resent {pl['resent']}, late answers {pl['late']}, steps past their tick {pl['missed']}, "
+    print(f"link: resent {pl['resent']}, late answers {pl['late']}, steps past their tick {pl['missed']} "
+          f"({pl.get('missed_in_flight', 0)} in flight), "
           f"duplicate answers {pl['duplicates']}, "
           f"duplicate states re-answered {c.get('duplicates', 0)}, stale states {c.get('stale', 0)}, "
           f"malformed {pl['bad_packets']}")

@@ -91,6 +91,7 @@ class PlantStats:
     resent: int = 0  # state messages resent after a timeout (lockstep)
     late: int = 0  # answers that arrived for an older step (lockstep: ignored)
     missed: int = 0  # real time: steps whose answer was not there by the next tick
+    missed_in_flight: int = 0  # ... of them after the release (before it: the launcher's, no flight step)
     duplicates: int = 0  # second answers for the current step, ignored
     bad_packets: int = 0
     bad_inputs: int = 0  # answers with non-finite controls (the last input was held)
@@ -107,6 +108,7 @@ class PlantStats:
             "resent": self.resent,
             "late": self.late,
             "missed": self.missed,
+            "missed_in_flight": self.missed_in_flight,
             "duplicates": self.duplicates,
             "bad_packets": self.bad_packets,
             "bad_inputs": self.bad_inputs,
@@ -363,6 +365,7 @@ class PlantProcess:
                 self._apply(hit, rtt)
                 continue
             self.stats.missed += 1
+            self.stats.missed_in_flight += int(self.released)
             if self._late is not None:  # the freshest input, computed for an earlier state
                 self._answered(time.perf_counter())
                 self._apply(self._late, float("nan"))

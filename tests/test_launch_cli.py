@@ -136,6 +136,13 @@ def test_realtime_launch_with_speed_factor(tmp_path):
     assert 250 - lag - STOP_TICKS <= s["steps"] <= 250, (s["steps"], lag)
     assert s["plant"]["realtime_factor"] < 4.4  # paced by the wall clock: never faster than asked
     assert s["plant"]["resent"] == 0  # real time never resends: a late answer holds the input
+    # every tick missed after the release is one step of the plant's log flown on a held input (rtt
+    # NaN); the ones before it (the launcher's, the controller still booting) are not flight steps
+    import numpy as np
+
+    rtt = np.load(tmp_path / "plant.npz")["rtt"]
+    pl = s["plant"]
+    assert pl["missed_in_flight"] == int(np.isnan(rtt).sum()) <= pl["missed"], pl
 
 
 FILES = Path(__file__).resolve().parents[1] / "missions" / "files"

@@ -74,18 +74,25 @@ class HoldCompensation:
             return self._cached[1]
         return flat_input(self.reference.sigma(t), self.airframe)
 
+    def _next_time(self, t: float) -> float:
+        """The next sample's time: (k + 1) dt for a step at t = k dt (the navigator's flight times,
+        so the reference's memo has it: k dt + dt differs from it in the last bit in a third of
+        the steps, one more sigma_d to evaluate), else t + dt."""
+        k = round(t / self.dt)
+        return (k + 1) * self.dt if k * self.dt == t else t + self.dt
+
     def prepare(self, t: float) -> None:
         """Upsilon[sigma_d(t + dt)] now, for a step at ``t`` to come: it depends on the reference
         only, so a caller that has answered the plant computes it off the critical path (the same
         floats as ``step`` computes on its own: the result does not change)."""
-        t_next = t + self.dt
+        t_next = self._next_time(t)
         if self._next is None or self._next[0] != t_next:
             self._next = (t_next, flat_input(self.reference.sigma(t_next), self.airframe))
 
     def step(self, t: float, xi: np.ndarray) -> np.ndarray:
         u = self.inner.step(t, xi)
         u_now = self._feedforward(t)
-        t_next = t + self.dt
+        t_next = self._next_time(t)
         if self._next is not None and self._next[0] == t_next:  # prepared after the last answer
             u_next = self._next[1]
         else:

@@ -379,8 +379,9 @@ def test_each_step_evaluates_the_reference_once():
     """The next step's sigma_d (for the law) and the one after (for the hold's feed-forward) are
     computed off the critical path, and never twice: the reference's memo keeps the last four
     (it was cleared whole when full, and the law's and the feed-forward's sigma_d were computed
-    again: 416 evaluations in 200 steps). The feed-forward's time is t + dt, the law's k dt: the same
-    float in 184 of these 200 steps, so a step evaluates sigma_d once, sometimes twice."""
+    again: 416 evaluations in 200 steps). The feed-forward's time was t + dt, the law's k dt: the
+    same float in 184 of these 200 steps (in a third of the steps at other times), so a step
+    evaluated sigma_d once, sometimes twice; it is now (k + 1) dt: once, always."""
     rig = Rig(controller="psi-dfl-rim", items=_items())
     rig.release()
     rig.step(5)
@@ -407,7 +408,7 @@ def test_each_step_evaluates_the_reference_once():
         n = 200
         rig.step(n)
     assert len(set(calls)) == len(calls)  # no time evaluated twice
-    assert n <= len(calls) < 1.25 * n, len(calls)
+    assert len(calls) == n, len(calls)  # one new time a step: the next step's feed-forward's
 
 
 def test_the_release_step_designs_no_gains_and_says_the_release_after_its_answer():

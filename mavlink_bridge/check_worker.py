@@ -7,7 +7,9 @@ of a large process, a stall the loop must not take in flight). The worker has th
 same navigator (airframe, home, laws) as at the fork; each check goes to it pickled
 (``MissionCheck``: the items, the start state, the parameters it needs), ``Navigator.run_check``
 runs there, and its results come back (the reference, the join, the error, the log's path line, the
-wall time). The loop polls for them from its tick, never blocks on them.
+wall time). A switch in flight (``SwitchBuild``) and the loiter a takeoff would fly (``LoiterBuild``,
+submitted at the arming) are built there the same way. The loop polls for them from its tick,
+never blocks on them.
 
 Both ways go in pieces, never whole on the loop. A 1,000-item result is about 3.7 MB pickled, and
 one C ``pickle.loads`` of it holds the GIL for 6-34 ms (quiet machine to load 8), beyond a control

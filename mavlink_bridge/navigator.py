@@ -1002,9 +1002,11 @@ class Navigator:
                 return
             jet = self._launch_jet(self.last_xi)
             key = self._jet_key(jet)
-            kept = [k for k in (self._loiter_cache, self._loiter_build) if k is not None]
-            if any(np.array_equal(k[0] if isinstance(k, tuple) else k.key, key) for k in kept):
-                return  # built, or being built, for this launch state
+            c, job = self._loiter_cache, self._loiter_build
+            built = c is not None and np.array_equal(c[0], key)
+            building = job is not None and np.array_equal(job.key, key)
+            if built or building:
+                return  # for this launch state
             self._loiter_build = LoiterBuild(key, jet, submitted=time.monotonic())
             self.submit_build(self._loiter_build)
         except (MissionError, ValueError, ArithmeticError):

@@ -1046,7 +1046,7 @@ class Navigator:
         if released is None:
             return None
         ref, kind = released
-        fref = FlightReference(ref, kind)
+        fref = FlightReference(ref, kind, dt=self.dt)
         opts = P.controller_options(self.params, name)
         try:
             ctrl = make_controller(name, fref, self.airframe, self.control_rate, **opts)

@@ -37,6 +37,7 @@ from tailsitter_sitl.vehicle.airframe import Airframe
 from tailsitter_sitl.vehicle.geodesy import Home
 
 PATH, MISSION, LOITER = "path", "mission", "loiter"
+BLOCK = 32  # control steps of sigma_d evaluated at once (FlightReference: 0.9 us a step, not 10-20)
 POSITION_ITEMS = (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_TURNS, MAV_CMD_NAV_LOITER_UNLIM)
 
 
@@ -50,9 +51,12 @@ class Segment:
 class FlightReference:
     """sigma_d(t) of the segment active at t (the last one that starts at or before t)."""
 
-    def __init__(self, ref: object, kind: str, t0: float = 0.0) -> None:
+    def __init__(self, ref: object, kind: str, t0: float = 0.0, dt: float | None = None) -> None:
         self.segments = [Segment(t0, ref, kind)]
         self._memo: dict[float, FlatOutput] = {}  # the last few sigma(t): a step asks for one t 2-4 times
+        self.dt = dt  # the control period: sigma_d on its grid k dt goes BLOCK steps at a time
+        self._block: tuple | None = None  # (k0, p (n, 5, 3), psi (n, 3), FlatOutputs made so far)
+        self._skip = (0, 0)  # steps [a, b) where the last attempt gave no block
 
     @property
     def current(self) -> Segment:
@@ -71,8 +75,49 @@ class FlightReference:
         if s is None:
             if len(memo) >= 4:  # the oldest out (dicts keep their insertion order)
                 del memo[next(iter(memo))]
-            s = memo[t] = self.segment_at(t).ref.sigma(t)  # type: ignore[attr-defined]
+            s = self._from_block(t)
+            if s is None:
+                s = self.segment_at(t).ref.sigma(t)  # type: ignore[attr-defined]
+            memo[t] = s
         return s
+
+    def _from_block(self, t: float) -> FlatOutput | None:
+        """sigma_d(t) from the block of BLOCK steps evaluated at once (``sigma_many`` of the current
+        segment's reference), for t = k dt on the control grid; None off the grid, before the
+        current segment, or where the reference gives no block (then: one at a time)."""
+        dt = self.dt
+        if dt is None:
+            return None
+        k = round(t / dt)
+        if k * dt != t:
+            return None
+        b = self._block
+        if b is None or not b[0] <= k < b[0] + len(b[3]):
+            if self._skip[0] <= k < self._skip[1]:  # no block here (an end, a phase boundary)
+                return None
+            b = self._new_block(k)
+            if b is None:
+                self._skip = (k, k + BLOCK)  # tried again a block later
+                return None
+        j = k - b[0]
+        s = b[3][j]
+        if s is None:
+            s = b[3][j] = FlatOutput(b[1][j], b[2][j])
+        return s
+
+    def _new_block(self, k: int) -> tuple | None:
+        seg = self.segments[-1]
+        many = getattr(seg.ref, "sigma_many", None)
+        assert self.dt is not None
+        ts = (k + np.arange(BLOCK)) * self.dt  # the same floats as k dt in Python
+        if many is None or ts[0] < seg.t0 - 1e-9:
+            return None
+        got = many(ts)
+        if got is None:
+            return None
+        p, psi = got
+        self._block = (k, p, psi, [None] * len(ts))
+        return self._block
 
     def switch(self, t0: float, ref: object, kind: str) -> None:
         """From ``t0`` on, fly ``ref`` (replaces any segment that would start at or after ``t0``)."""
@@ -80,6 +125,7 @@ class FlightReference:
             self.segments.pop()
         self.segments.append(Segment(t0, ref, kind))
         self._memo.clear()
+        self._block, self._skip = None, (0, 0)
 
 
 def loiter_from(start: FlatOutput, t0: float, airframe: Airframe,

@@ -105,6 +105,13 @@ class MissionReference(ItemOrder):
             return self.end_loiter.sigma(t)
         return FlatOutput(self._pos.derivs(t, 4), self._psi.derivs(t, 2)[:, 0])
 
+    def sigma_many(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """sigma_d at every time of ``ts`` (increasing) at once: p and its first 4 derivatives
+        (n, 5, 3), psi and its first 2 (n, 3); None past the end (the loiter: one at a time)."""
+        if ts[-1] > self.t_end:
+            return None
+        return self._pos.derivs_many(ts, 4), self._psi.derivs_many(ts, 2)[:, :, 0]
+
     def positions(self, dt: float = 0.1) -> np.ndarray:
         """The reference path sampled every ``dt`` s over [t0, t_end], shape (n, 3)."""
         ts = np.append(np.arange(self.t0, self.t_end, dt), self.t_end)

@@ -57,6 +57,19 @@ class PiecewisePoly:
         i = bisect_right(self._knot_list, t) - 1
         return min(max(i, 0), len(self._h_list) - 1)
 
+    def derivs_many(self, ts: np.ndarray, nder: int) -> np.ndarray:
+        """``derivs`` at every time of ``ts`` at once, shape (len(ts), nder + 1, dim) (the same
+        values to the last bits: another order of the sums)."""
+        ts = np.asarray(ts, dtype=float)
+        legs = np.clip(np.searchsorted(self.knots, ts, side="right") - 1, 0, len(self._h_list) - 1)
+        s = (ts - self.knots[legs]) / self.h[legs]
+        order = len(self._pow)
+        k = min(nder, order - 1) + 1
+        out = np.einsum("nkdm,nm->nkd", self._D[legs, :k], s[:, None] ** self._pow)
+        if k < nder + 1:
+            out = np.concatenate([out, np.zeros((len(ts), nder + 1 - k, out.shape[2]))], axis=1)
+        return out
+
     def derivs(self, t: float, nder: int) -> np.ndarray:
         """Values and time derivatives 0..nder at t, shape (nder + 1, dim) (legs extrapolate)."""
         i = self.leg(t)

@@ -120,6 +120,21 @@ class CruiseSpline:
         psi = base + wrap_angle(math.atan2(vy, vx) - base)
         return FlatOutput(p, np.array([psi, c / n, (dc * n - c * dn) / (n * n)]))
 
+    def sigma_many(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        p = self.pos.derivs_many(ts, 4)
+        vx, vy, ax, ay, jx, jy = p[:, 1, 0], p[:, 1, 1], p[:, 2, 0], p[:, 2, 1], p[:, 3, 0], p[:, 3, 1]
+        n = vx * vx + vy * vy
+        c = vx * ay - vy * ax
+        dc = vx * jy - vy * jx
+        dn = 2.0 * (vx * ax + vy * ay)
+        i = np.clip(np.rint((ts - self.t0) / PSI_TABLE_DT).astype(int), 0, len(self._ts) - 1)
+        base = self._psi[i]
+        psi = np.empty((len(ts), 3))
+        psi[:, 0] = base + wrap_angle(np.arctan2(vy, vx) - base)
+        psi[:, 1] = c / n
+        psi[:, 2] = (dc * n - c * dn) / (n * n)
+        return p, psi
+
 
 class HeldLine:
     """A ``LineProfile`` with a fixed heading."""
@@ -130,6 +145,14 @@ class HeldLine:
 
     def sigma(self, t: float) -> FlatOutput:
         return FlatOutput(self.line.p_derivs(t), np.array([self.line.psi, 0.0, 0.0]))
+
+    def sigma_many(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        p = self.line.p_derivs_many(ts)
+        if p is None:
+            return None
+        psi = np.zeros((len(ts), 3))
+        psi[:, 0] = self.line.psi
+        return p, psi
 
 
 class VtolReference(ItemOrder):
@@ -164,6 +187,17 @@ class VtolReference(ItemOrder):
             if t < ph.t1:
                 return seg.sigma(t)
         return self.segments[-1].sigma(t)
+
+    def sigma_many(self, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """``sigma`` at every time of ``ts`` (increasing) at once, when they are all in one phase
+        (else None: one at a time)."""
+        if ts[0] < 0.0:
+            return None
+        last = len(self.segments) - 1
+        for k, (seg, ph) in enumerate(zip(self.segments, self.phases)):
+            if ts[0] < ph.t1:
+                return seg.sigma_many(ts) if ts[-1] < ph.t1 or k == last else None  # type: ignore[no-any-return]
+        return self.segments[-1].sigma_many(ts)  # type: ignore[no-any-return]
 
     def positions(self, dt: float = 0.1) -> np.ndarray:
         ts = np.append(np.arange(0.0, self.t_end, dt), self.t_end)

@@ -64,6 +64,8 @@ class LineProfile:
             self._pcoef.append(np.ascontiguousarray(pc))
         self._start_list = self.starts.tolist()  # (bisect on floats: cheaper than searchsorted)
         self._dur_list = [ph.duration for ph in phases]
+        self._durations = np.array(self._dur_list)  # (for p_derivs_many)
+        self._pcoef_all = np.array(self._pcoef) if self._pcoef else np.zeros((0, 5, 3, DEGREE + 1))
 
     def end_point(self) -> np.ndarray:
         return self.start + self.length * self.direction
@@ -101,6 +103,22 @@ class LineProfile:
             out[k + 1, :len(c)] = c
         out[1, 0] += ph.v0
         return out
+
+    def p_derivs_many(self, ts: np.ndarray) -> np.ndarray | None:
+        """``p_derivs`` at every time of ``ts`` (increasing) at once, shape (n, 5, 3), when they
+        are all before the profile's end or all after it (else None: one at a time)."""
+        if ts[0] >= self.t_end:  # after it: on at the last speed
+            x = np.zeros((len(ts), 5))
+            x[:, 0] = self.length + self.phases[-1].v1 * (ts - self.t_end)
+            x[:, 1] = self.phases[-1].v1
+            p = x[:, :, None] * self.direction[None, None, :]
+            p[:, 0] += self.start
+            return p
+        if ts[-1] >= self.t_end:
+            return None
+        idx = np.maximum(np.searchsorted(self.starts, ts, side="right") - 1, 0)
+        u = (ts - self.starts[idx]) / self._durations[idx]
+        return np.einsum("nkdm,nm->nkd", self._pcoef_all[idx], u[:, None] ** _POWERS)
 
     def p_derivs(self, t: float) -> np.ndarray:
         """p, p', .., p'''' at t, shape (5, 3): phase i's (5, 3, DEGREE + 1) coefficients (the

@@ -18,7 +18,7 @@ from tailsitter_sitl.mavlink_bridge.heartbeat import MODE_HOLD, MODE_MISSION
 from tailsitter_sitl.mavlink_bridge.navigator import Navigator
 from tailsitter_sitl.mavlink_bridge.parameter import ParameterService
 from tailsitter_sitl.mavlink_bridge.params import param_table
-from tailsitter_sitl.missions.flight import LOITER, MISSION
+from tailsitter_sitl.missions.flight import BLOCK, LOITER, MISSION
 from tailsitter_sitl.missions.items import MissionItem
 from tailsitter_sitl.missions.missionfile import path_items
 from tailsitter_sitl.missions.paths import get_path
@@ -381,19 +381,25 @@ def test_each_step_evaluates_the_reference_once():
     (it was cleared whole when full, and the law's and the feed-forward's sigma_d were computed
     again: 416 evaluations in 200 steps). The feed-forward's time was t + dt, the law's k dt: the
     same float in 184 of these 200 steps (in a third of the steps at other times), so a step
-    evaluated sigma_d once, sometimes twice; it is now (k + 1) dt: once, always."""
+    evaluated sigma_d once, sometimes twice; it is now (k + 1) dt: once, always, and BLOCK steps of
+    the grid at a time (``FlightReference``: the reference's ``sigma_many``)."""
     rig = Rig(controller="psi-dfl-rim", items=_items())
     rig.release()
     rig.step(5)
     seg = rig.nav.flight.reference.current.ref
     calls: list[float] = []
-    original, control = type(seg).sigma, rig.nav.control
+    original, original_many, control = type(seg).sigma, type(seg).sigma_many, rig.nav.control
     inside = [False]  # (the rig's plant asks the reference for its states too: not counted)
 
     def counted(self, t):
         if inside[0]:
             calls.append(t)
         return original(self, t)
+
+    def counted_many(self, ts):
+        if inside[0]:
+            calls.extend(float(t) for t in ts)
+        return original_many(self, ts)
 
     def navigating(*args):
         inside[0] = True
@@ -404,11 +410,14 @@ def test_each_step_evaluates_the_reference_once():
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(type(seg), "sigma", counted)
+        mp.setattr(type(seg), "sigma_many", counted_many)
         mp.setattr(rig.nav, "control", navigating)
         n = 200
         rig.step(n)
     assert len(set(calls)) == len(calls)  # no time evaluated twice
-    assert len(calls) == n, len(calls)  # one new time a step: the next step's feed-forward's
+    # one new time a step, the next step's feed-forward's, in blocks of BLOCK steps on the grid
+    assert n - BLOCK <= len(calls) <= n + BLOCK, len(calls)
+    assert all(round(t * RATE) * (1.0 / RATE) == t for t in calls)  # k dt, as the navigator stamps
 
 
 def test_the_release_step_designs_no_gains_and_says_the_release_after_its_answer():

@@ -17,8 +17,9 @@ machine, quiet (16) or beside one busy process (10); beside two busy processes t
 0.2-2.3 % of its steps alone before any upload, and such runs give no verdict (6 of 6). In one of
 two fresh-clone suites the window held two inputs in a row once: the test stays a non-strict xfail.
 After the arming's loiter went to the check worker and the plant's MCAP writer is forked before the
-flight (docs/performance.md, "Off the answer's path"): 16 of 18 runs alone passed, quiet; in the two
-failures the plant itself sent no state for 10 ms as the check's result came back (probe).
+flight (docs/performance.md, "Off the answer's path"): 18 of 21 runs alone passed, quiet; in two
+failures probed, the plant sent no state for 10 ms as the check's result came back, and the tick
+that accepted the result took 7.4 ms of the loop.
 """
 
 import math
@@ -91,9 +92,9 @@ def _longest_hold(rtt: np.ndarray) -> int:
     "issue 10 open: on 2026-12-18 (third session), with the release step fixed, 26 of 26 runs alone "
     "passed (16 quiet, 10 beside one busy process), but in the fresh-clone suite on a31542e the "
     "window held two inputs in a row once (t = 16.6 s, during the 7.5 s check; 2 held in the whole "
-    "flight), and the suite on d3f6b8c passed it; on 2026-12-18 (fourth session) 16 of 18 runs alone "
-    "passed after the arming and mirror fixes, the plant silent 10 ms in the two failures: not yet "
-    "shown that an upload never does "
+    "flight), and the suite on d3f6b8c passed it; on 2026-12-18 (fourth session) 18 of 21 runs alone "
+    "passed after the arming and mirror fixes (the plant starved 10 ms, or the acceptance's 7.4 ms "
+    "tick, in the failures probed): not yet shown that an upload never does "
     "(docs/performance.md, \"The release step\", \"Off the answer's path\")"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
     launch = path_items(get_path("ascending-turn"), HOME, 4)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import numpy as np
@@ -78,6 +79,8 @@ class HoldCompensation:
         """The next sample's time: (k + 1) dt for a step at t = k dt (the navigator's flight times,
         so the reference's memo has it: k dt + dt differs from it in the last bit in a third of
         the steps, one more sigma_d to evaluate), else t + dt."""
+        if not math.isfinite(t):
+            return t + self.dt
         k = round(t / self.dt)
         return (k + 1) * self.dt if k * self.dt == t else t + self.dt
 

@@ -83,10 +83,11 @@ class FlightReference:
 
     def _from_block(self, t: float) -> FlatOutput | None:
         """sigma_d(t) from the block of BLOCK steps evaluated at once (``sigma_many`` of the current
-        segment's reference), for t = k dt on the control grid; None off the grid, before the
-        current segment, or where the reference gives no block (then: one at a time)."""
+        segment's reference), for t = k dt on the control grid; None off the grid (a non-finite t
+        too), before the current segment, or where the reference gives no block (then: one at a
+        time)."""
         dt = self.dt
-        if dt is None:
+        if dt is None or not math.isfinite(t):
             return None
         k = round(t / dt)
         if k * dt != t:

@@ -76,3 +76,19 @@ def test_off_the_grid_and_after_a_switch_one_at_a_time():
         for k in range(40):
             plain.sigma(k * DT)
         assert calls == {"one": 40, "many": 0}
+
+
+def test_a_time_off_the_numbers_is_what_one_at_a_time_gives():
+    """A non-finite t (a loiter flight's duration is inf) is not a grid step: it goes to the segment
+    as one at a time does (NaN in, NaN out; inf, the end loiter's own error), never an error of the
+    block's index arithmetic."""
+    import math
+
+    ref = load_mission(resolve_mission("ascending-turn"), AF).reference
+    fr = FlightReference(ref, MISSION, dt=DT)
+    assert np.all(np.isnan(fr.sigma(math.nan).p[0]))
+    with pytest.raises(ValueError) as blocked:
+        fr.sigma(math.inf)
+    with pytest.raises(ValueError) as single:
+        ref.sigma(math.inf)
+    assert str(blocked.value) == str(single.value)

@@ -57,15 +57,14 @@ class LineProfile:
         self.duration = self.t_end - t0
         self.length = float(self.offsets[-1])
         self._coef = [self._phase_coef(ph, float(off)) for ph, off in zip(phases, self.offsets[:-1])]
-        self._pcoef = []  # per phase, [k, axis, power]: the direction times x^(k)'s (+ the start in p)
-        for c in self._coef:
-            pc = c[:, None, :] * self.direction[None, :, None]
-            pc[0, :, 0] += self.start
-            self._pcoef.append(np.ascontiguousarray(pc))
+        # [phase, k, axis, power]: the direction times x^(k)'s coefficients (+ the start in p)
+        self._pcoef = np.zeros((len(phases), 5, 3, DEGREE + 1))
+        for i, c in enumerate(self._coef):
+            self._pcoef[i] = c[:, None, :] * self.direction[None, :, None]
+            self._pcoef[i, 0, :, 0] += self.start
+        self._durations = np.array([ph.duration for ph in phases])
         self._start_list = self.starts.tolist()  # (bisect on floats: cheaper than searchsorted)
-        self._dur_list = [ph.duration for ph in phases]
-        self._durations = np.array(self._dur_list)  # (for p_derivs_many)
-        self._pcoef_all = np.array(self._pcoef) if self._pcoef else np.zeros((0, 5, 3, DEGREE + 1))
+        self._dur_list = self._durations.tolist()  # (one phase's u in Python floats)
 
     def end_point(self) -> np.ndarray:
         return self.start + self.length * self.direction
@@ -118,7 +117,7 @@ class LineProfile:
             return None
         idx = np.maximum(np.searchsorted(self.starts, ts, side="right") - 1, 0)
         u = (ts - self.starts[idx]) / self._durations[idx]
-        return np.einsum("nkdm,nm->nkd", self._pcoef_all[idx], u[:, None] ** _POWERS)
+        return np.einsum("nkdm,nm->nkd", self._pcoef[idx], u[:, None] ** _POWERS)
 
     def p_derivs(self, t: float) -> np.ndarray:
         """p, p', .., p'''' at t, shape (5, 3): phase i's (5, 3, DEGREE + 1) coefficients (the

@@ -37,7 +37,7 @@ from tailsitter_sitl.vehicle.airframe import Airframe
 from tailsitter_sitl.vehicle.geodesy import Home
 
 PATH, MISSION, LOITER = "path", "mission", "loiter"
-BLOCK = 32  # control steps of sigma_d evaluated at once (FlightReference: 0.9 us a step, not 10-20)
+BLOCK = 32  # steps of sigma_d evaluated at once (FlightReference: 4.8-5.3 us a step in-process, not 8.7-11.9)
 POSITION_ITEMS = (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_TURNS, MAV_CMD_NAV_LOITER_UNLIM)
 
 

@@ -91,7 +91,7 @@ class PlantStats:
     resent: int = 0  # state messages resent after a timeout (lockstep)
     late: int = 0  # answers that arrived for an older step (lockstep: ignored)
     missed: int = 0  # real time: steps whose answer was not there by the next tick
-    missed_in_flight: int = 0  # ... of them after the release (before it: the launcher's, no flight step)
+    missed_in_flight: int = 0  # ... of them that flew a logged step (from the release on, itself included)
     duplicates: int = 0  # second answers for the current step, ignored
     bad_packets: int = 0
     bad_inputs: int = 0  # answers with non-finite controls (the last input was held)
@@ -365,15 +365,15 @@ class PlantProcess:
                 self._apply(hit, rtt)
                 continue
             self.stats.missed += 1
-            self.stats.missed_in_flight += int(self.released)
             if self._late is not None:  # the freshest input, computed for an earlier state
                 self._answered(time.perf_counter())
-                self._apply(self._late, float("nan"))
+                self._apply(self._late, float("nan"))  # (may be the release: a flight step)
             elif not self.released:
                 self.stats.held_steps += 1
                 self.k += 1
             else:  # nothing new: hold the last input
                 self._apply_held()
+            self.stats.missed_in_flight += int(self.released)  # this tick flew a step (rtt NaN)
 
     def _apply_held(self) -> None:
         gone = self._silent  # the controller silent for CONTROLLER_TIMEOUT: the fail-safe input

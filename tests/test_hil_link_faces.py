@@ -7,6 +7,7 @@
   launcher until an armed answer, a state resent when no answer comes.
 """
 
+import json
 import socket
 import subprocess
 import time
@@ -212,3 +213,54 @@ def test_plant_starts_at_its_spawn_state_plus_the_seed_bias(tmp_path, seed):
     log = np.load(tmp_path / "p.npz")
     assert np.array_equal(log["launch_state"], initial_state(ref, AF, seed))
     assert log["xi"].shape == (0, 12)
+
+
+def test_realtime_release_on_a_late_answer_is_a_flight_step_on_a_held_input(tmp_path):
+    """In real time an armed answer that comes a tick late still releases the plant (the freshest
+    input, for an older state): that step is flown, logged with rtt NaN, and counted in
+    ``missed_in_flight``, like every later tick whose answer was not there (the launch summary's
+    "M in flight" is the count of the log's NaN rows)."""
+    port, = free_udp_ports(1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    sock.settimeout(120.0)  # a hang guard: the plant's start took over 10 s on a busy machine
+    # a quarter of real time: a 16 ms tick, so the answers after the release are on time on a busy machine
+    plant = subprocess.Popen(tailsitter("sitl", "--url", f"udpout:127.0.0.1:{port}", "--no-noise",
+                                        "--realtime", "0.25", "--steps", "4", "--json", "--log",
+                                        str(tmp_path / "p.npz")),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    mav = ml.MAVLink(None, 1, 1)
+    controls = wire.input_to_controls(np.zeros(4), AF)
+
+    def answer(usec: int, addr) -> None:
+        sock.sendto(mav.hil_actuator_controls_encode(usec, controls, 1 | 128, 1).pack(mav), addr)
+
+    try:
+        late_sent, answered = False, -1
+        while plant.poll() is None:
+            try:
+                data, addr = sock.recvfrom(65535)
+            except TimeoutError:
+                break
+            for m in ml.MAVLink(None).parse_buffer(data) or ():
+                if m.get_type() != "HIL_STATE_QUATERNION":
+                    continue
+                if not late_sent:
+                    if m.time_usec >= 4000:  # the tick of state 0 is over: answer state 0 now, late
+                        answer(0, addr)
+                        late_sent, answered = True, m.time_usec  # (this tick's state stays unanswered)
+                elif m.time_usec > answered:  # after the release: every state at once
+                    answer(m.time_usec, addr)
+                    answered = m.time_usec
+            sock.settimeout(2.0)
+        out, err = plant.communicate(timeout=30)
+    finally:
+        if plant.poll() is None:
+            plant.kill()
+        sock.close()
+    assert plant.returncode == 0, err
+    s = json.loads(out)
+    rtt = np.load(tmp_path / "p.npz")["rtt"]
+    assert s["release_usec"] == 0 and s["steps"] == 4 == len(rtt)
+    assert np.isnan(rtt[0])  # the release step: flown on the late answer
+    assert s["missed_in_flight"] == int(np.isnan(rtt).sum()) <= s["missed"], s

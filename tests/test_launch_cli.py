@@ -136,8 +136,9 @@ def test_realtime_launch_with_speed_factor(tmp_path):
     assert 250 - lag - STOP_TICKS <= s["steps"] <= 250, (s["steps"], lag)
     assert s["plant"]["realtime_factor"] < 4.4  # paced by the wall clock: never faster than asked
     assert s["plant"]["resent"] == 0  # real time never resends: a late answer holds the input
-    # every tick missed after the release is one step of the plant's log flown on a held input (rtt
-    # NaN); the ones before it (the launcher's, the controller still booting) are not flight steps
+    # every tick missed from the release on (the release itself when its armed answer came late) is
+    # one step of the plant's log flown on a held input (rtt NaN); the ones before it (the
+    # launcher's, the controller still booting) are not flight steps
     import numpy as np
 
     rtt = np.load(tmp_path / "plant.npz")["rtt"]

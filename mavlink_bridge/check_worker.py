@@ -16,15 +16,23 @@ one C ``pickle.loads`` of it holds the GIL for 6-34 ms (quiet machine to load 8)
 period; the pure-Python unpickler (which lets the loop take the GIL back) took 135-165 ms of the
 loop's CPU share for it, and the real-time loop missed ticks all along (tests/test_upload_realtime.py);
 pickling a 1,000-item check on the loop took 3.5 ms. So both are pickled split (``split_dumps``):
-every list or tuple longer than ``PIECE_ITEMS`` goes in pieces of that many items (a check's 1,000
-items, a tuple, pickled whole held the GIL for 12.7 ms) and every large numpy array in a piece of
-its own, each its own pickle, loaded one by one with C ``pickle.loads`` (``PieceLoader``; the
-largest piece of a 1,000-item result 1.5 ms, most a few µs). A sender thread pickles and sends each
-check, yielding the GIL after every piece (``yield_gil``); the loop's ``submit`` only queues it. A
-reader thread reads each result's pieces (waiting on the pipe without the GIL) and queues them; the
-loop loads them itself, LOAD_SLICE_S at a time from its tick, which runs right after an answer to
-the plant (``Autopilot.run``). A reader thread that loaded them beside the loop, yielding after each
-piece, still cost the loop a piece at each of its own GIL releases (a 2.3 ms answer, probe).
+every list, tuple or dict longer than ``PIECE_ITEMS`` goes in pieces of that many items (a check's
+1,000 items, a tuple, pickled whole held the GIL for 12.7 ms) and every numpy array larger than
+PIECE_BYTES in a piece of its own whose data the loaded array uses where it lies (``_array_piece``:
+read-only, no copy; copying a 1,000-item spline's 2.4 MB table took 1.6-2.1 ms of a real-time loop),
+each its own pickle, loaded one by one with C ``pickle.loads`` (``PieceLoader``). A result does not
+carry the check's items back: the loop has them (``shared``: references by index, a run of them as
+one; loading 1,000 items was 1.7 ms). Measured on a 1,000-item in-flight result (/tmp probe, quiet
+machine): 2.3 ms to load in all, the largest piece 0.27-0.32 ms (it was 6.1 ms and 0.5 ms; the
+progress targets' numpy points were 3.1 ms of it: ``missions/progress.Target``). A sender thread
+pickles and sends each check, yielding the GIL after every piece (``yield_gil``); the loop's
+``submit`` only queues it. A reader thread reads each result's pieces (waiting on the pipe without
+the GIL) and queues them with the check's key (sent first); the loop loads them itself,
+LOAD_SLICE_S at a time from its tick, which runs right after an answer to the plant
+(``Autopilot.run``), and a tick that loaded pieces does nothing more with them: the result is acted
+on (a mission accepted, a switch flown) at the next tick. A reader thread that loaded them beside
+the loop, yielding after each piece, still cost the loop a piece at each of its own GIL releases (a
+2.3 ms answer, probe).
 The worker runs at idle priority (``mavlink_bridge.priority``: SCHED_IDLE, CPU time the loop and
 the plant do not want), its nice set to +10 for when it is raised. At nice +10 alone, a 1,000-item
 build on one core of two still delayed the loop's answers: in 3 alternating pairs of real-time
@@ -49,6 +57,7 @@ from __future__ import annotations
 
 import gc
 import io
+import itertools
 import multiprocessing
 import os
 import pickle
@@ -69,8 +78,9 @@ LOAD_SLICE_S = 0.001  # s of a poll spent at most loading a result (at least one
 STARVE_WINDOW_S = 0.25  # s of wall time between two samples of the worker's CPU time, a check pending
 STARVED_SHARE = 0.25  # of a core: a worker that got less in a window is starved (raised to normal)
 PIECE_ITEMS = 64  # list items per piece of a split result (64 mission items load in about 0.3 ms)
-PIECE_BYTES = 1 << 18  # a numpy array larger than this is a piece of its own (0.25 MB: a copy, ~0.05 ms)
-RESULT_FIELDS = ("ref", "join", "error", "path_points", "wall", "targets")
+PIECE_BYTES = 1 << 16  # a numpy array larger than this is a piece of its own, loaded without a copy
+ARRAY_PIECE = b"NDA1"  # the first bytes of such a piece (a pickle's are 0x80, PROTO)
+RESULT_FIELDS = ("ref", "join", "error", "path_points", "wall", "targets", "reach")
 
 
 def _portable_error(exc: Exception | None) -> Exception | None:
@@ -80,52 +90,120 @@ def _portable_error(exc: Exception | None) -> Exception | None:
     return MissionError(None, f"check failed: {type(exc).__name__}: {exc}", mavlink.MAV_MISSION_ERROR)
 
 
+class _Split:
+    """What one ``split_dumps`` shares between its pieces: the pieces so far, the objects already
+    made pieces (``known``), the ``pause`` after each piece, and the objects the receiver already
+    has (``shared``: id -> index; sent as references, never pickled)."""
+
+    def __init__(self, pause: Callable[[], None] | None, shared: tuple | list) -> None:
+        self.pieces: list[bytes] = []
+        self.known: dict[int, Any] = {}
+        self.pause = pause
+        self.shared = {id(x): i for i, x in enumerate(shared)}
+
+
 class _SplitPickler(pickle.Pickler):
     """Pickles ``root`` with every list or tuple longer than PIECE_ITEMS (but ``root`` itself) as pieces of
     PIECE_ITEMS items and every numpy array larger than PIECE_BYTES as a piece, each a pickle of its
     own appended to ``pieces`` before the pickles that refer to them (so they load in order); an object
-    met twice is one piece (``known``: one object again)."""
+    met twice is one piece (``known``: one object again). A shared object is a reference to its index
+    (``("shared", (i,))``), a list or tuple of consecutive shared ones (a mission's items from item k
+    on) one reference to the run (``("run", (kind, i, n))``)."""
 
-    def __init__(self, file: io.BytesIO, root: object, pieces: list[bytes], memo: dict[int, Any],
-                 pause: Callable[[], None] | None) -> None:
+    def __init__(self, file: io.BytesIO, root: object, split: _Split) -> None:
         super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
-        self.root, self.pieces, self.known, self.pause = root, pieces, memo, pause
+        self.root, self.split = root, split
+
+    def _shared_run(self, obj: list | tuple) -> tuple | None:
+        shared = self.split.shared
+        first = shared.get(id(obj[0]))
+        if first is None:
+            return None
+        for j, x in enumerate(obj):
+            if shared.get(id(x)) != first + j:
+                return None
+        return ("run", (type(obj).__name__, first, len(obj)))
 
     def persistent_id(self, obj: Any) -> Any:
         if obj is self.root:
             return None
+        split = self.split
+        if split.shared:
+            i = split.shared.get(id(obj))
+            if i is not None:
+                return ("shared", (i,))
         kind = type(obj)
+        if (kind is list or kind is tuple) and split.shared and len(obj) > 1:
+            run = self._shared_run(obj)
+            if run is not None:
+                return run
         if (kind is list or kind is tuple) and len(obj) > PIECE_ITEMS:
-            known = self.known.get(id(obj))
+            known = split.known.get(id(obj))
             if known is None:
-                ids = tuple(_split(list(obj[i:i + PIECE_ITEMS]), self.pieces, self.known, self.pause)
+                ids = tuple(_split(list(obj[i:i + PIECE_ITEMS]), split)
                             for i in range(0, len(obj), PIECE_ITEMS))
-                known = self.known[id(obj)] = (obj, (kind.__name__, ids))  # (obj kept: its id stays its own)
+                known = split.known[id(obj)] = (obj, (kind.__name__, ids))  # (obj kept: its id stays its own)
+            return known[1]
+        if kind is dict and len(obj) > PIECE_ITEMS:  # (a mission's waypoint times): its items in pieces
+            known = split.known.get(id(obj))
+            if known is None:
+                pairs = list(obj.items())
+                ids = tuple(_split(pairs[i:i + PIECE_ITEMS], split)
+                            for i in range(0, len(pairs), PIECE_ITEMS))
+                known = split.known[id(obj)] = (obj, ("dict", ids))
             return known[1]
         if kind is np.ndarray and obj.nbytes > PIECE_BYTES:
-            known = self.known.get(id(obj))
+            known = split.known.get(id(obj))
             if known is None:
-                piece = _split(obj, self.pieces, self.known, self.pause)
-                known = self.known[id(obj)] = (obj, ("array", (piece,)))
+                piece = _split_array(obj, split)
+                known = split.known[id(obj)] = (obj, ("array", (piece,)))
             return known[1]
         return None
 
 
-def _split(obj: Any, pieces: list[bytes], memo: dict[int, Any], pause: Callable[[], None] | None) -> int:
+def _array_piece(arr: np.ndarray) -> bytes | None:
+    """A large array as a piece that loads without a copy: ARRAY_PIECE, the length of its pickle's
+    head and the offset of its data (16-byte aligned), the head (protocol 5, the data out of band),
+    the data. None where the array has no one contiguous buffer (then: pickled whole)."""
+    buffers: list[pickle.PickleBuffer] = []
+    head = pickle.dumps(arr, protocol=5, buffer_callback=buffers.append)
+    if len(buffers) != 1:
+        return None
+    try:
+        raw = buffers[0].raw()
+    except BufferError:  # (not contiguous)
+        return None
+    offset = -(-(16 + len(head)) // 16) * 16
+    return b"".join((ARRAY_PIECE, len(head).to_bytes(4, "little"), offset.to_bytes(8, "little"), head,
+                     bytes(offset - 16 - len(head)), raw))
+
+
+def _split_array(arr: np.ndarray, split: _Split) -> int:
+    piece = _array_piece(arr)
+    if piece is None:
+        return _split(arr, split)
+    split.pieces.append(piece)
+    if split.pause is not None:
+        split.pause()
+    return len(split.pieces) - 1
+
+
+def _split(obj: Any, split: _Split) -> int:
     buf = io.BytesIO()
-    _SplitPickler(buf, obj, pieces, memo, pause).dump(obj)
-    pieces.append(buf.getvalue())
-    if pause is not None:
-        pause()
-    return len(pieces) - 1
+    _SplitPickler(buf, obj, split).dump(obj)
+    split.pieces.append(buf.getvalue())
+    if split.pause is not None:
+        split.pause()
+    return len(split.pieces) - 1
 
 
-def split_dumps(obj: Any, pause: Callable[[], None] | None = None) -> list[bytes]:
+def split_dumps(obj: Any, pause: Callable[[], None] | None = None, shared: tuple | list = ()) -> list[bytes]:
     """``obj`` pickled in pieces (module docstring); the last piece is ``obj``'s own. ``pause`` is
-    called after each piece (``yield_gil`` on a thread beside the loop)."""
-    pieces: list[bytes] = []
-    _split(obj, pieces, {}, pause)
-    return pieces
+    called after each piece (``yield_gil`` on a thread beside the loop). The objects of ``shared``
+    (which the receiver has, in the same order: a check's own items) go as references to them."""
+    split = _Split(pause, shared)
+    _split(obj, split)
+    return split.pieces
 
 
 def yield_gil() -> None:
@@ -137,10 +215,10 @@ class PieceLoader:
     """Loads ``split_dumps``'s pieces one C ``pickle.loads`` at a time (``step``), in order: the
     object is ``result`` once ``done``."""
 
-    def __init__(self, pieces: list[bytes]) -> None:
-        self.pieces, self.next = pieces, 0
+    def __init__(self, pieces: list[bytes], shared: tuple | list = (), key: Any = None) -> None:
+        self.pieces, self.next, self.shared, self.key = pieces, 0, shared, key
         self.objs: list[Any] = []
-        self._wholes: dict[tuple, list | tuple] = {}
+        self._wholes: dict[tuple, list | tuple | dict] = {}
 
     @property
     def done(self) -> bool:
@@ -154,30 +232,54 @@ class PieceLoader:
         kind, ids = pid
         if kind == "array":
             return self.objs[ids[0]]
-        if kind not in ("list", "tuple"):
+        if kind == "shared":
+            if not 0 <= ids[0] < len(self.shared):
+                raise pickle.UnpicklingError(f"shared object {ids[0]} of {len(self.shared)}")
+            return self.shared[ids[0]]
+        if kind == "run":
+            of, first, n = ids
+            if of not in ("list", "tuple") or not (0 <= first and n > 0 and first + n <= len(self.shared)):
+                raise pickle.UnpicklingError(f"shared run {ids} of {len(self.shared)}")
+            run = self.shared[first:first + n]
+            return list(run) if of == "list" else tuple(run)
+        if kind not in ("list", "tuple", "dict"):
             raise pickle.UnpicklingError(f"unknown piece reference {kind!r}")
         whole = self._wholes.get((kind, ids))
         if whole is None:
-            items = [x for i in ids for x in self.objs[i]]
-            whole = self._wholes[(kind, ids)] = items if kind == "list" else tuple(items)
+            items = list(itertools.chain.from_iterable([self.objs[i] for i in ids]))  # (in C)
+            whole = self._wholes[(kind, ids)] = (items if kind == "list" else tuple(items) if kind == "tuple"
+                                                 else dict(items))
         return whole
 
     def step(self, until: float | None = None) -> bool:
         """Load the next piece, and more while ``time.perf_counter()`` is before ``until`` (None: all
         of them); whether all are loaded."""
         while not self.done:
-            unpickler = pickle.Unpickler(io.BytesIO(self.pieces[self.next]))
-            unpickler.persistent_load = self._load  # type: ignore[assignment]
-            self.objs.append(unpickler.load())
+            piece = self.pieces[self.next]
+            if piece[:4] == ARRAY_PIECE:  # one array, its data used where it lies (read-only)
+                view = memoryview(piece)
+                head, offset = int.from_bytes(piece[4:8], "little"), int.from_bytes(piece[8:16], "little")
+                if not 16 + head <= offset <= len(piece):
+                    raise pickle.UnpicklingError(f"array piece {self.next}: head {head}, data at {offset} "
+                                                 f"of {len(piece)} bytes")
+                arr = pickle.loads(view[16:16 + head], buffers=[view[offset:]])
+                if type(arr) is not np.ndarray:
+                    raise pickle.UnpicklingError(f"array piece {self.next} holds a {type(arr).__name__}")
+                self.objs.append(arr)
+            else:
+                unpickler = pickle.Unpickler(io.BytesIO(piece))
+                unpickler.persistent_load = self._load  # type: ignore[assignment]
+                self.objs.append(unpickler.load())
             self.next += 1
             if until is not None and time.perf_counter() >= until:
                 break
         return self.done
 
 
-def split_loads(pieces: list[bytes]) -> Any:
-    """The object of ``split_dumps``'s pieces, loaded one piece per C ``pickle.loads``."""
-    loader = PieceLoader(pieces)
+def split_loads(pieces: list[bytes], shared: tuple | list = ()) -> Any:
+    """The object of ``split_dumps``'s pieces (with the same ``shared``), loaded one piece per C
+    ``pickle.loads``."""
+    loader = PieceLoader(pieces, shared)
     loader.step()
     return loader.result
 
@@ -199,31 +301,40 @@ def _serve(run_check: Callable[[Any], None], conn: Any, idle: bool) -> None:
             os._exit(0)
         run_check(check)
         check.error = _portable_error(check.error)
-        try:
-            pieces = split_dumps((key, {name: getattr(check, name) for name in RESULT_FIELDS}))
+        try:  # the check's items go back as references: the loop has them (1.7 ms of a 1,000-item load)
+            pieces = split_dumps({name: getattr(check, name, None) for name in RESULT_FIELDS},
+                                 shared=_shared_of(check))
         except Exception as exc:  # noqa: BLE001 - e.g. a result that does not pickle: said as the error
             error = MissionError(None, f"check result not sent: {exc}", mavlink.MAV_MISSION_ERROR)
-            pieces = split_dumps((key, {"ref": None, "join": None, "path_points": None, "wall": check.wall,
-                                        "targets": None, "error": error}))
-        conn.send(len(pieces))
+            pieces = split_dumps({"ref": None, "join": None, "path_points": None, "wall": check.wall,
+                                  "targets": None, "reach": None, "error": error})
+        conn.send((key, len(pieces)))
         for piece in pieces:
             conn.send_bytes(piece)
 
 
+def _shared_of(check: Any) -> tuple | list:
+    """The objects both ends have of ``check``: its items (the loop keeps the check it sent)."""
+    items = getattr(check, "items", ())
+    return items if isinstance(items, (tuple, list)) else ()
+
+
 def _read(conn: Any, results: queue.SimpleQueue) -> None:
     """The reader thread: each result's pieces read off the loop (the pipe waited on without the
-    GIL) and queued whole; the loop loads them itself, a slice at a time (``CheckWorker.poll``)."""
+    GIL) and queued whole with its key; the loop loads them itself, a slice at a time
+    (``CheckWorker.poll``)."""
     while True:
         try:
-            pieces = [conn.recv_bytes() for _ in range(conn.recv())]
+            key, n = conn.recv()
+            pieces = [conn.recv_bytes() for _ in range(n)]
         except (EOFError, OSError):
             return  # (the worker is gone: poll fails its checks)
-        results.put(("pieces", pieces))
+        results.put(("pieces", (key, pieces)))
 
 
 def _failed(check: Any, why: str) -> dict[str, Any]:
     """The result fields of a check that never reached the worker (``poll`` fails it with them)."""
-    return {"ref": None, "join": None, "path_points": None, "targets": None,
+    return {"ref": None, "join": None, "path_points": None, "targets": None, "reach": None,
             "wall": getattr(check, "wall", 0.0), "error": MissionError(None, why, mavlink.MAV_MISSION_ERROR)}
 
 
@@ -292,13 +403,16 @@ class CheckWorker:
         self.pending[self._key] = check
         self.outbox.put((self._key, check))  # pickled and sent by the sender thread (a failure: a result)
 
-    def poll(self, budget_s: float = LOAD_SLICE_S) -> None:
+    def poll(self, budget_s: float = LOAD_SLICE_S) -> bool:
         """On the loop (its tick, right after an answer to the plant): take every result that has
         come back, loading a result's pieces for about ``budget_s`` s at most, the rest at the
-        next poll (never blocks)."""
+        next poll (never blocks). Whether it loaded any: a tick that did has spent its share, and
+        the results it finished are acted on at the next one (``MissionService._tick_checks``)."""
         until = time.perf_counter() + budget_s
+        loaded = False
         while True:
             if self._loading is not None:
+                loaded = True
                 if not self._load_some(until):
                     break
                 continue
@@ -307,7 +421,9 @@ class CheckWorker:
             except queue.Empty:
                 break
             if key == "pieces":
-                self._loading = PieceLoader(fields)
+                key, pieces = fields
+                check = self.pending.get(key)  # (None: failed meanwhile; its result is dropped)
+                self._loading = PieceLoader(pieces, _shared_of(check) if check is not None else (), key)
             elif key is None:
                 self._fail_pending(fields)
             else:
@@ -316,9 +432,11 @@ class CheckWorker:
             self._fail_pending(f"the check worker exited (code {self.proc.exitcode})")
         if self.idle:
             self._pace(time.monotonic())
+        return loaded
 
     def _load_some(self, until: float) -> bool:
-        """Load the current result's pieces until ``until``; whether it is done (and finished)."""
+        """Load the current result's pieces until ``until``; whether the poll may go on (never after
+        a result is finished: the next one at the next poll)."""
         loader = self._loading
         assert loader is not None
         if loader.next == 0:  # no collection inside the loading (it would walk all its objects)
@@ -326,22 +444,24 @@ class CheckWorker:
             gc.disable()
         try:
             done = loader.step(until)
-        except Exception as exc:  # noqa: BLE001 - a result that does not unpickle: its checks fail
+        except Exception as exc:  # noqa: BLE001 - a result that does not unpickle: its check fails
             done = True
             self._loading = None
-            self._fail_pending(f"a check result did not unpickle: {type(exc).__name__}: {exc}")
+            self._fail(loader.key, f"a check result did not unpickle: {type(exc).__name__}: {exc}")
         if not done:
             return False
         if self._loading is not None:
             self._loading = None
-            key, fields = loader.result
-            self._finish(key, fields)
+            if isinstance(loader.result, dict):
+                self._finish(loader.key, loader.result)
+            else:
+                self._fail(loader.key, f"a check result was a {type(loader.result).__name__}, not its fields")
         # A reference lives for the flight: frozen, as the node freezes its heap at the start, the
         # full collections on the loop do not walk its tens of thousands of objects.
         gc.freeze()
         if self._gc_was_enabled:
             gc.enable()
-        return time.perf_counter() < until
+        return False
 
     def _finish(self, key: int, fields: dict[str, Any]) -> None:
         check = self.pending.pop(key, None)
@@ -376,6 +496,12 @@ class CheckWorker:
         self._raised = raised
         if self.proc.pid is not None:
             set_idle(self.proc.pid, not raised)
+
+    def _fail(self, key: Any, why: str) -> None:
+        check = self.pending.pop(key, None)
+        if check is not None:
+            check.error = MissionError(None, why, mavlink.MAV_MISSION_ERROR)
+            check.done = True
 
     def _fail_pending(self, why: str) -> None:
         for check in self.pending.values():

@@ -264,7 +264,8 @@ class MissionService:
 
     def _tick_checks(self) -> None:
         if self.worker is not None:
-            self.worker.poll()
+            if self.worker.poll():  # it loaded a result for its share of this tick: act on it at the next
+                return
             self.ap.navigator.poll_switch()
         for key, pending in list(self.checks.items()):
             if pending.check.done and self.checks.get(key) is pending:

@@ -140,6 +140,7 @@ class MissionCheck:
     join: object | None = None  # the reference from the measured state (far from the mission's start)
     radius: float = DEFAULT_ACCEPTANCE_RADIUS  # NAV_ACC_RAD when it was prepared
     targets: list | None = None  # in flight: the new segment's progress targets, found off the loop
+    reach: list | None = None  # in flight: its (seq, t) in order (``_reach_times``, off the loop too)
     done: bool = False  # set last, by run_check
 
 
@@ -166,6 +167,7 @@ class SwitchBuild:
     path_points: tuple | None = None
     radius: float = DEFAULT_ACCEPTANCE_RADIUS  # NAV_ACC_RAD when it was submitted
     targets: list | None = None  # the segment's progress targets, found off the loop
+    reach: list | None = None  # its (seq, t) in order
     done: bool = False
 
 
@@ -184,6 +186,7 @@ class LoiterBuild:
     wall: float = 0.0
     path_points: tuple | None = None
     targets: list | None = None
+    reach: list | None = None
     done: bool = False
 
 
@@ -255,7 +258,7 @@ class Navigator:
         self.controller_params: dict[str, float] | None = None
         self.controller_errors = 0
         self._ref_cache: tuple | None = None
-        self._inflight: tuple | None = None  # (items, reference, t0, targets) checked for an upload in flight
+        self._inflight: tuple | None = None  # (items, ref, t0, targets, reach): an upload checked in flight
         self._deferred: dict | None = None  # a start/resume waiting on the loiter for a feasible join
         self._retrying = False
         self._unfinished: tuple | None = None  # (flight, xi) of a computed step not yet finished
@@ -409,7 +412,7 @@ class Navigator:
                 check.ref = mission_from(items, max(0, int(check.home_item)), self.home, self.airframe,
                                          check.start, check.t0)  # type: ignore[arg-type]
                 self._check_inverse(check.controller, check.ref, check.t0)
-                check.targets = self._targets(check.items, check.ref, check.radius)
+                check.reach, check.targets = self._targets(check.items, check.ref, check.radius)
             elif check.path is None:
                 self._check_distance(check.items, check.home_item, check.state, check.limits[0])
                 check.ref = build_reference(check.items, self.home, self.airframe, home_item=check.home_item)
@@ -436,14 +439,14 @@ class Navigator:
         if len(check.items) >= 100 and check.ref is not None:  # (a short mission's cost is its fixed part)
             self._build_per_item = max(0.001, (check.wall - BUILD_S0) / len(check.items))
         if check.path_points is not None:
-            self._paths = {id(check.ref): (check.ref, *check.path_points)}
+            self._keep_path(check.ref, check.path_points)
         f = self.flight
         if check.in_flight:
             if f is None or not self._flying_mission() or (id(f), len(f.switches)) != check.generation:
                 return False
             if f.t + self.dt > check.t0 + 1e-9:
                 return False
-            self._inflight = (check.items, check.ref, check.t0, check.targets)
+            self._inflight = (check.items, check.ref, check.t0, check.targets, check.reach)
         elif self._flying_mission():
             return False
         else:
@@ -585,12 +588,15 @@ class Navigator:
         return None
 
     # -- switches in flight (missions/flight.py) --------------------------------------------
-    def _switch(self, ref: object, kind: str, t0: float, why: str, targets: list | None = None) -> None:
+    def _switch(self, ref: object, kind: str, t0: float, why: str, targets: list | None = None,
+                reach: list | None = None) -> None:
+        """Fly ``ref`` from ``t0``; ``targets`` and ``reach``: its progress, found off the loop (1,000
+        items' sort and positions are milliseconds the loop need not spend), else found here."""
         f = self.flight
         assert f is not None
         f.reference.switch(t0, ref, kind)
         if kind == MISSION:
-            f.reach_times = _reach_times(getattr(ref, "waypoint_times", {}))
+            f.reach_times = reach if reach is not None else _reach_times(getattr(ref, "waypoint_times", {}))
             f.reached = 0
             f.progress = (Progress(targets) if targets is not None  # (found off the loop)
                           else self._progress_of(f.reach_times, ref, kind))
@@ -686,10 +692,11 @@ class Navigator:
         self.port.statustext(mavlink.MAV_SEVERITY_ERROR, f"Mission {why} denied: {error}")
         return False
 
-    def _switched(self, index: int, why: str, ref: object, t0: float, targets: list | None = None) -> None:
+    def _switched(self, index: int, why: str, ref: object, t0: float, targets: list | None = None,
+                  reach: list | None = None) -> None:
         self._deferred = None
         self.mission.current = index
-        self._switch(ref, MISSION, t0, why, targets)
+        self._switch(ref, MISSION, t0, why, targets, reach)
         self.port.statustext(mavlink.MAV_SEVERITY_INFO, f"Mission {why} at item {index}, t = {t0:.3f} s")
 
     # -- switches built off the loop (SwitchBuild) -------------------------------------------------
@@ -712,7 +719,7 @@ class Navigator:
         wall = time.monotonic()
         try:
             job.ref = mission_from(job.items, job.index, self.home, self.airframe, job.start, job.t0)
-            job.targets = self._targets(job.items, job.ref, job.radius)
+            job.reach, job.targets = self._targets(job.items, job.ref, job.radius)
             if self.log is not None:
                 job.path_points = _sampled_path(job.ref, job.t0)
         except Exception as exc:  # noqa: BLE001 - reported by poll_switch, on the loop
@@ -752,8 +759,8 @@ class Navigator:
             self.send_mission_current()
             return
         if job.path_points is not None:
-            self._paths = {id(job.ref): (job.ref, *job.path_points)}
-        self._switched(job.index, job.why, job.ref, job.t0, job.targets)
+            self._keep_path(job.ref, job.path_points)
+        self._switched(job.index, job.why, job.ref, job.t0, job.targets, job.reach)
 
     def _retry(self, f: Flight) -> None:
         d = self._deferred
@@ -817,9 +824,9 @@ class Navigator:
         f = self.flight
         pending, self._inflight = self._inflight, None
         if f is not None and pending is not None and pending[0] == self.mission.items:
-            _, ref, t0, targets = pending  # a new mission uploaded in flight: flown at once, from item 0
+            _, ref, t0, targets, reach = pending  # a new mission uploaded in flight: flown now, from item 0
             self.mission.current = self._first_flown(self.mission.items, 0)
-            self._switch(ref, MISSION, t0, "upload", targets)
+            self._switch(ref, MISSION, t0, "upload", targets, reach)
             self.port.statustext(mavlink.MAV_SEVERITY_INFO, f"New mission flown from item "
                                  f"{self.mission.current}, t = {t0:.3f} s")
         elif f is not None and not self.mission.items and self.armed and f.phase == MISSION:
@@ -977,12 +984,17 @@ class Navigator:
         self._loiter_build = None
         if job.error is None and job.ref is not None:
             self._loiter_cache = (job.key, job.ref)
+            if job.path_points is not None:
+                self._keep_path(job.ref, job.path_points)
 
     def _run_loiter_build(self, job: LoiterBuild) -> None:
         """In the worker: the takeoff's loiter from the launch jet."""
         wall = time.monotonic()
         try:
             job.ref = loiter_from(job.jet, 0.0, self.airframe)
+            if self.log is not None:  # its /paths line, as _log_path draws it (one turn: 3.5 ms of the loop)
+                t1 = float(getattr(job.ref, "t_entry", 0.0)) + _loiter_turn(job.ref)
+                job.path_points = (0.0, t1, _path_points(job.ref, 0.0, t1))
         except Exception as exc:  # noqa: BLE001 - the takeoff builds it again and reports it
             job.error = exc
         job.wall = time.monotonic() - wall
@@ -1097,12 +1109,13 @@ class Navigator:
             reach = [(i, duration * (i + 1) / n) for i in range(n)]
         return [(s, min(t, duration)) for s, t in reach]
 
-    def _targets(self, items: tuple[MissionItem, ...], ref: object, radius: float) -> list:
-        """A mission segment's progress targets (as ``_progress_of``; any process: the check worker
-        finds them, 1,000 item positions are milliseconds the loop need not spend)."""
+    def _targets(self, items: tuple[MissionItem, ...], ref: object, radius: float) -> tuple[list, list]:
+        """A mission segment's (seq, t) in order and its progress targets (as ``_progress_of``; any
+        process: the check worker finds them, 1,000 item positions are milliseconds the loop need
+        not spend)."""
         home_seq = items[0].seq if self.home_item(items) else None
         reach = _reach_times(getattr(ref, "waypoint_times", {}))
-        return targets_of(reach, items, self.home, ref, radius, home_seq=home_seq)
+        return reach, targets_of(reach, items, self.home, ref, radius, home_seq=home_seq)
 
     def _progress_of(self, reach: list[tuple[int, float]], ref: object, kind: str) -> Progress:
         """The position targets of a segment's items (missions/progress.py)."""
@@ -1181,6 +1194,13 @@ class Navigator:
         if self.log is not None:
             self.log.step(f.t, xi, f.u, xi_d, u_ff, internals if isinstance(internals, dict) else None)
 
+    def _keep_path(self, ref: object, points: tuple) -> None:
+        """Keep a reference's /paths line sampled off the loop, (t0, t1, positions), for ``_log_path``
+        (the last few: a loiter kept for the release, a check's, a switch's)."""
+        if len(self._paths) >= 4:
+            del self._paths[next(iter(self._paths))]
+        self._paths[id(ref)] = (ref, *points)
+
     def _log_path(self, ref: object, t0: float, kind: str) -> None:
         """The new segment's path on /paths (entity ``reference``, then ``reference/N``)."""
         f = self.flight
@@ -1190,7 +1210,7 @@ class Navigator:
             t1 = float(getattr(ref, "t_entry", t0)) + _loiter_turn(ref)
         else:
             t1 = t0 + min(f.duration - t0 if math.isfinite(f.duration) else 60.0, 600.0)
-        ready = self._paths.pop(id(ref), None)  # sampled by the mission check, off the loop
+        ready = self._paths.get(id(ref))  # sampled off the loop (by the check worker)
         pts = ready[3] if ready is not None and ready[1:3] == (t0, t1) else _path_points(ref, t0, t1)
         self.log.reference_path(t0, pts, f"reference/{f.paths_logged}" if f.paths_logged else "reference")
         f.paths_logged += 1

@@ -46,16 +46,27 @@ LOOKAHEAD = 2.0  # s: a target this far ahead of the reference's time may be rea
 class Target:
     seq: int
     t: float  # when the reference reaches it (s of flight)
-    point: np.ndarray | None  # None: no position (a DO item, the home item)
+    point: tuple[float, ...] | None  # x, y, z as Python floats (given as any 3-vector); None: no position
     radius: float
-    _xyz: tuple[float, ...] | None = field(init=False, repr=False, compare=False)  # point, as floats
 
     def __post_init__(self) -> None:
-        self._xyz = None if self.point is None else tuple(float(v) for v in self.point)
+        if self.point is not None:
+            self.point = tuple(float(v) for v in self.point)
 
     def distance(self, p: tuple[float, ...] | np.ndarray) -> float:
         """|p - point| (inf without a point): Python floats, a step's few targets in microseconds."""
-        return math.inf if self._xyz is None else math.dist(tuple(p), self._xyz)
+        return math.inf if self.point is None else math.dist(tuple(p), self.point)
+
+    def __reduce__(self) -> tuple:
+        """Pickled as its four values, restored without ``__post_init__`` (the check worker sends
+        1,000 targets back to the loop: 3.1 ms to load as numpy points, measured)."""
+        return (_restore_target, (self.seq, self.t, self.point, self.radius))
+
+
+def _restore_target(seq: int, t: float, point: tuple[float, ...] | None, radius: float) -> Target:
+    tg = object.__new__(Target)
+    tg.__dict__.update(seq=seq, t=t, point=point, radius=radius)
+    return tg
 
 
 def acceptance_radius(item: MissionItem, default: float) -> float:
@@ -74,7 +85,7 @@ def targets_of(reach_times: list[tuple[int, float]], items: tuple[MissionItem, .
     out = []
     for seq, t in reach_times:
         it = by_seq.get(seq)
-        point: np.ndarray | None = None
+        point: np.ndarray | tuple[float, ...] | None = None
         radius = float(default_radius)
         if on_path:
             point = np.asarray(ref.sigma(t).p[0], dtype=float)  # type: ignore[attr-defined]
@@ -84,7 +95,7 @@ def targets_of(reach_times: list[tuple[int, float]], items: tuple[MissionItem, .
             point, radius = item_position(it, home), acceptance_radius(it, default_radius)
         elif it.command in (MAV_CMD_NAV_LOITER_TURNS, MAV_CMD_NAV_LOITER_UNLIM) + VTOL_COMMANDS:
             point = np.asarray(ref.sigma(t).p[0], dtype=float)  # type: ignore[attr-defined]
-        out.append(Target(seq, float(t), point, radius))
+        out.append(Target(seq, float(t), None if point is None else tuple(float(v) for v in point), radius))
     return out
 
 

@@ -70,6 +70,7 @@ class Log:
     def __init__(self) -> None:
         self.steps: list[tuple[float, np.ndarray]] = []
         self.paths: list[str] = []
+        self.path_points: list[np.ndarray] = []
 
     def step(self, t, xi, u, xi_d, u_ff, internals) -> None:
         self.steps.append((t, np.array(xi)))
@@ -79,6 +80,7 @@ class Log:
 
     def reference_path(self, t, points, entity_id="reference") -> None:
         self.paths.append(entity_id)
+        self.path_points.append(np.array(points))
 
     def close(self) -> None:
         pass
@@ -481,15 +483,20 @@ def test_with_a_check_worker_the_takeoff_loiter_is_built_there():
 
     rig = Rig(controller="csfl", items=_items())
     rig.step()  # on the launcher: the state is known
-    here: list[int] = []
-    real = nav_mod.loiter_from
+    here: list[str] = []
+    real, real_points = nav_mod.loiter_from, nav_mod._path_points
 
     def counted(*a, **k):
-        here.append(1)  # (in the worker's memory, after its fork, for the worker's calls)
+        here.append("loiter_from")  # (in the worker's memory, after its fork, for the worker's calls)
         return real(*a, **k)
+
+    def sampled(*a, **k):
+        here.append("_path_points")
+        return real_points(*a, **k)
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(nav_mod, "loiter_from", counted)
+        mp.setattr(nav_mod, "_path_points", sampled)
         worker = CheckWorker(rig.nav.run_check)
         try:
             rig.nav.submit_build = worker.submit
@@ -507,15 +514,19 @@ def test_with_a_check_worker_the_takeoff_loiter_is_built_there():
                 time.sleep(0.005)
             assert job.done and job.error is None, job.error
             assert rig.step() is not None  # released the step after it came back
+            rig.step(2)  # its /paths line is logged a step after the release
         finally:
             worker.close()
-    assert here == []  # never built in this process
+    assert here == []  # never built, nor its /paths line sampled (3.5 ms of a real-time loop), here
+    assert rig.log.paths == ["reference"]
     f = rig.nav.flight
     assert f.phase == LOITER and f.reference.current.ref is job.ref
     fresh = loiter_from(rig.nav._launch_jet(rig.nav.last_xi), 0.0, AF)
     for t in (0.0, 1.3, 7.9):
         a, b = job.ref.sigma(t), fresh.sigma(t)
         assert np.array_equal(a.p, b.p) and np.array_equal(a.psi, b.psi)
+    turn = fresh.t_entry + nav_mod._loiter_turn(fresh)  # the line drawn: one turn, as sampled here
+    assert np.array_equal(rig.log.path_points[0], real_points(fresh, 0.0, turn))
 
 
 def test_a_takeoff_flies_the_loiter_built_on_the_launcher():

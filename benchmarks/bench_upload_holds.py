@@ -33,6 +33,7 @@ PASS = re.compile(r"MISSION_COUNT to MISSION_ACK ([\d.]+) s; (\d+) steps from th
 SKIP = re.compile(r"(\d+) of (\d+) steps before the upload on a held input \(longest (\d+); from the upload "
                   r"on: (\d+) of (\d+), longest (\d+)[;)]")
 RUNS = re.compile(r"runs of 2\+ (?:before it|held in the window) at t = (\[.*?\]) s")
+RETRIES = re.compile(r"check retries (\d+)")  # checks of the upload the flight outran (built again)
 RESULT = re.compile(r"\b1 (passed|failed|skipped|xfailed|xpassed)\b")
 
 
@@ -45,6 +46,8 @@ def one() -> dict:
     runs = RUNS.search(out)  # (t, length) of the runs of 2+ held inputs the test names
     if runs and runs.group(1) != "[]":
         row["runs_2plus"] = runs.group(1)
+    retries = RETRIES.search(out)
+    row["retries"] = int(retries.group(1)) if retries else None
     m = PASS.search(out)
     if m:
         ack, w_n, w_held, w_long, all_n, all_held, all_long = m.groups()
@@ -72,7 +75,7 @@ def main() -> int:
     args = ap.parse_args()
     rows = []
     print(f"{'run':>4s} {'result':>8s} {'before: steps held longest':>28s} "
-          f"{'window: steps held longest':>28s} {'ACK s':>6s}")
+          f"{'window: steps held longest':>28s} {'ACK s':>6s} {'retries':>7s}")
     for k in range(1, args.runs + 1):
         row = one()
         rows.append(row)
@@ -80,7 +83,8 @@ def main() -> int:
         ack = f"{row['ack_s']:6.2f}" if row["ack_s"] is not None else f"{'-':>6s}"
         tail = f"  {row['tail']}" if "tail" in row else ""
         tail += f"  runs of 2+ at (t, n): {row['runs_2plus']}" if "runs_2plus" in row else ""
-        print(f"{k:4d} {row['result']:>8s} {_cells(b)} {_cells(w)} {ack}{tail}", flush=True)
+        retried = f"{row['retries']:7d}" if row["retries"] is not None else f"{'-':>7s}"
+        print(f"{k:4d} {row['result']:>8s} {_cells(b)} {_cells(w)} {ack} {retried}{tail}", flush=True)
     paired = [r for r in rows if r.get("before") and r.get("window")]
     bad_before = sum(r["before"][2] >= 2 for r in paired)
     bad_window = sum(r["window"][2] >= 2 for r in paired)

@@ -18,6 +18,7 @@ a mission that cannot be flown from there is rejected, the old one kept).
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -47,6 +48,8 @@ DEFAULT_RETRIES = 5
 NAV_COMMANDS = (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_LOITER_TURNS,
                 mavlink.MAV_CMD_NAV_VTOL_TAKEOFF, mavlink.MAV_CMD_NAV_VTOL_LAND)  # VTOL: missions/vtol.py
 SUPPORTED_COMMANDS = NAV_COMMANDS + (MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_CMD_DO_VTOL_TRANSITION)
+
+logger = logging.getLogger("tailsitter controller")
 
 
 def check_item(item: MissionItem) -> None:
@@ -117,7 +120,7 @@ class MissionService:
         self.uploads: dict[int, Upload] = {}  # keyed by id(link): one transfer per partner link
         self.checks: dict[int, PendingCheck] = {}  # complete uploads being checked, by id(link)
         self.worker: CheckWorker | None = None  # the check's process (start_worker), forked once
-        self.stats = {"uploads": 0, "rejected": 0, "cancelled": 0, "downloads": 0}
+        self.stats = {"uploads": 0, "rejected": 0, "cancelled": 0, "downloads": 0, "check_retries": 0}
 
     # -- dispatch -------------------------------------------------------------------------------
     def handle(self, link: Link, msg, now: float) -> None:
@@ -250,6 +253,9 @@ class MissionService:
             return
         items = pending.check.items
         if not accepted:  # the flight moved on while it was checked: again, from where it is now
+            self.stats["check_retries"] += 1
+            logger.info(f"mission check of {len(items)} items (try {pending.tries}, built in "
+                        f"{pending.check.wall:.2f} s): the flight moved on meanwhile, checked again")
             if pending.tries >= CHECK_TRIES:
                 self._reject_to(pending.link, pending.sysid, pending.compid, mavlink.MAV_MISSION_ERROR,
                                 f"the check did not keep up with the flight ({pending.tries} tries)")

@@ -139,7 +139,7 @@ def _items(n: int = 4) -> list[MissionItem]:
     return path_items(get_path("ascending-turn"), HOME, n)
 
 
-def _ahead(nav: Navigator, n: int = 6) -> tuple[MissionItem, ...]:
+def _ahead(nav: Navigator, n: int = 6, first_s: float = 2.5) -> tuple[MissionItem, ...]:
     """A DO_CHANGE_SPEED to the current speed and ``n`` waypoints straight ahead of the reference,
     one per second of flight (as tests/test_gcs_inflight.py uploads in flight)."""
     s = nav.setpoint()
@@ -148,7 +148,7 @@ def _ahead(nav: Navigator, n: int = 6) -> tuple[MissionItem, ...]:
     items = [MissionItem(seq=0, frame=ml.MAV_FRAME_MISSION, command=ml.MAV_CMD_DO_CHANGE_SPEED, param1=1.0,
                          param2=speed, param3=-1.0)]
     for k in range(1, n + 1):
-        lat, lon, z = enu_to_latlon_e7(p + v * (2.5 + (k - 1)), HOME)
+        lat, lon, z = enu_to_latlon_e7(p + v * (first_s + (k - 1)), HOME)
         items.append(MissionItem(seq=k, frame=ml.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
                                  command=ml.MAV_CMD_NAV_WAYPOINT, param4=math.nan, x=lat, y=lon, z=z))
     return tuple(items)
@@ -239,6 +239,36 @@ def test_mission_uploaded_in_flight_is_flown_at_once():
     assert rig.log.paths == ["reference", "reference/1"]
     rig.fly_until(f.duration + 0.2)
     assert f.complete and rig.port.reached() == [s for s, _ in f.reach_times]
+
+
+def test_realtime_check_outrun_by_the_flight_is_prepared_again_further_ahead():
+    """Real time: an upload's check starts the new mission at a t0 ahead of the flight by the build
+    time expected; when the flight is past t0 by the time the check is accepted, ``accept_check``
+    says so (False: nothing switched) and the check is prepared again from further ahead
+    (``lead_scale``), and that one is flown from its t0 with the progress found with it (reach
+    times and targets, as the worker finds them)."""
+    rig = Rig(items=_items())
+    rig.nav.realtime = True
+    rig.release()
+    rig.fly_until(3.0)
+    new = _ahead(rig.nav, first_s=6.0)
+    t_late = rig.nav.flight.t
+    late = rig.nav.prepare_check(new)
+    assert late.in_flight and late.t0 > rig.nav.flight.t
+    rig.nav.run_check(late)  # (as the worker does)
+    assert late.reach is not None and [tg.seq for tg in late.targets] == [s for s, _ in late.reach]
+    rig.step(int(round((late.t0 - rig.nav.flight.t) * RATE)) + 1)  # the flight passes t0 meanwhile
+    n_switches = len(rig.nav.flight.switches)
+    assert rig.nav.accept_check(late) is False and len(rig.nav.flight.switches) == n_switches
+    again = rig.nav.prepare_check(new, lead_scale=2.0)
+    f = rig.nav.flight
+    assert again.t0 - f.t >= 2 * (late.t0 - t_late) - 2 / RATE  # twice the lead (on the step grid)
+    rig.nav.run_check(again)
+    assert rig.nav.accept_check(again) is True
+    rig.store.items, rig.store.current = new, 0  # what MissionService._commit does
+    rig.nav.mission_changed()
+    assert f.switches[-1]["why"] == "upload" and f.switches[-1]["t"] == again.t0
+    assert f.reach_times is again.reach and f.progress.targets is again.targets
 
 
 def test_mission_cleared_in_flight_loiters():

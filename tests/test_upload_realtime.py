@@ -176,5 +176,6 @@ def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
           f"{int(np.isnan(rtt).sum())} held, longest {_longest_hold(rtt)}; rtt median "
           f"{np.nanmedian(rtt) * 1e6:.0f} us, p99 {np.nanpercentile(rtt, 99) * 1e6:.0f} us; "
           f"superseded states {stats['hil'].get('superseded')}; runs of 2+ held in the window at t = "
-          f"{_hold_runs(log['t'][k_count:], window)[:5]} s")
+          f"{_hold_runs(log['t'][k_count:], window)[:5]} s; "
+          f"check retries {stats['mission']['check_retries']}")
     assert _longest_hold(window) <= 1  # no gap longer than two control periods

@@ -33,6 +33,7 @@ PASS = re.compile(r"MISSION_COUNT to MISSION_ACK ([\d.]+) s; (\d+) steps from th
 SKIP = re.compile(r"(\d+) of (\d+) steps before the upload on a held input \(longest (\d+); from the upload "
                   r"on: (\d+) of (\d+), longest (\d+)[;)]")
 RUNS = re.compile(r"runs of 2\+ (?:before it|held in the window) at t = (\[.*?\]) s")
+LATE = re.compile(r"plant's latest send in ms\) (\[.*?\]);")  # the runs again, with the plant's own lateness
 RETRIES = re.compile(r"check retries (\d+)")  # checks of the upload the flight outran (built again)
 RESULT = re.compile(r"\b1 (passed|failed|skipped|xfailed|xpassed)\b")
 
@@ -46,6 +47,9 @@ def one() -> dict:
     runs = RUNS.search(out)  # (t, length) of the runs of 2+ held inputs the test names
     if runs and runs.group(1) != "[]":
         row["runs_2plus"] = runs.group(1)
+        late = LATE.search(out)
+        if late:
+            row["runs_2plus"] = late.group(1)  # (t, n, the latest the plant's states of the run left, ms)
     retries = RETRIES.search(out)
     row["retries"] = int(retries.group(1)) if retries else None
     m = PASS.search(out)
@@ -82,7 +86,7 @@ def main() -> int:
         b, w = row.get("before"), row.get("window")
         ack = f"{row['ack_s']:6.2f}" if row["ack_s"] is not None else f"{'-':>6s}"
         tail = f"  {row['tail']}" if "tail" in row else ""
-        tail += f"  runs of 2+ at (t, n): {row['runs_2plus']}" if "runs_2plus" in row else ""
+        tail += f"  runs of 2+ at (t, n[, plant late ms]): {row['runs_2plus']}" if "runs_2plus" in row else ""
         retried = f"{row['retries']:7d}" if row["retries"] is not None else f"{'-':>7s}"
         print(f"{k:4d} {row['result']:>8s} {_cells(b)} {_cells(w)} {ack} {retried}{tail}", flush=True)
     paired = [r for r in rows if r.get("before") and r.get("window")]

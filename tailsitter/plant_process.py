@@ -27,7 +27,9 @@ mission's reference, Xi[sigma_d(0)]), plus the eq (28) initial bias of ``seed`` 
   MAV_STATE_STANDBY on it. A controller started after the release reads it and refuses to arm.
 
 The log (``.npz``): per released control step k, t = k / control_rate, the true state xi (before
-the step), the input u applied (as received, before noise and limits) and the HIL round trip (s).
+the step), the input u applied (as received, before noise and limits), the HIL round trip (s; NaN:
+no answer by the next tick, the input held) and, in real time, how late the state left after its
+tick (``late``, s; NaN in lockstep): a plant that got no CPU sends late, its controller not to blame.
 It is spooled to disk as the plant flies (``tailsitter.steplog``): the process's memory does not
 grow with the flight's length.
 """
@@ -36,6 +38,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import signal
 import time
 from dataclasses import dataclass
@@ -170,6 +173,7 @@ class PlantProcess:
         self._applied_usec = -1  # time_usec of the newest answer applied
         self._late = None
         self._unlogged: tuple | None = None  # the last step's log row, written after the next send
+        self._late_s = math.nan  # real time: s the current state left after its tick (the log's ``late``)
         self.k = 0  # simulated step index: time_usec = k * period_us
         self.log = StepLog(spool_dir)  # per released step, on disk (module docstring)
         self._next_hb = 0.0
@@ -262,7 +266,7 @@ class PlantProcess:
             release = self.stats.release_usec
             assert release is not None  # set at the release, just above
             k_ref = (self.k * self.period_us - release) // self.period_us
-            self._unlogged = (k_ref * self.dt, self.plant.xi, u, rtt)  # logged once the next state left
+            self._unlogged = (k_ref * self.dt, self.plant.xi, u, rtt, self._late_s)  # logged after next send
             try:
                 self.plant.step(u, self.dt)  # (a new state array: the one above stays as it was)
             except (NonFiniteError, GimbalLockError) as exc:
@@ -345,6 +349,7 @@ class PlantProcess:
             want = self.k * self.period_us
             t_send = time.perf_counter()
             self.link.send_bytes(self._state_packet())
+            self._late_s = t_send - next_tick  # (this tick's time: a plant that got no CPU sends late)
             self._log_step()
             next_tick += period
             hit = None

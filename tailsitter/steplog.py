@@ -1,9 +1,9 @@
 """The plant's per-step log, spooled to disk as it flies: memory stays flat however long the flight.
 
-Each released control step appends one row (t, xi[12], u[4], rtt) to a small in-memory buffer of
-``CHUNK_ROWS`` rows; a full buffer is written to an anonymous temporary file (float64, row-major,
-144 bytes a step) beside the final log. At the end ``write_npz`` streams the columns from that file
-into the same ``.npz`` as before (``t``, ``xi`` (N, 12), ``u`` (N, 4), ``rtt`` plus the extra
+Each released control step appends one row (t, xi[12], u[4], rtt, late) to a small in-memory buffer
+of ``CHUNK_ROWS`` rows; a full buffer is written to an anonymous temporary file (float64, row-major,
+152 bytes a step) beside the final log. At the end ``write_npz`` streams the columns from that file
+into the same ``.npz`` as before (``t``, ``xi`` (N, 12), ``u`` (N, 4), ``rtt``, ``late`` plus the extra
 arrays given, e.g. ``launch_state`` and ``summary``): an uncompressed zip of ``.npy`` members,
 written chunk by chunk (so neither flying nor writing holds the whole log), then renamed into
 place. ``np.load`` reads it as any ``np.savez`` file. The spool file has no name: nothing is left
@@ -28,14 +28,14 @@ import numpy as np
 if TYPE_CHECKING:
     from tailsitter_sitl.flightlog import FlightLog, Vehicle
 
-CHUNK_ROWS = 4096  # rows buffered in memory (4096 x 144 B = 576 KB)
-COLUMNS = {"t": (0, 1), "xi": (1, 13), "u": (13, 17), "rtt": (17, 18)}  # name -> column slice
-WIDTH = 18
+CHUNK_ROWS = 4096  # rows buffered in memory (4096 x 152 B = 608 KB)
+COLUMNS = {"t": (0, 1), "xi": (1, 13), "u": (13, 17), "rtt": (17, 18), "late": (18, 19)}  # name -> columns
+WIDTH = 19
 MIRROR_S = 0.5  # the MCAP mirror gets the rows every this many seconds of flight (one chunk each)
 
 
 class StepLog:
-    """Rows of (t, xi, u, rtt) spooled to a temporary file in ``spool_dir`` (default: the system's)."""
+    """Rows of (t, xi, u, rtt, late) spooled to a temporary file in ``spool_dir`` (default: the system's)."""
 
     def __init__(self, spool_dir: Path | str | None = None, chunk_rows: int = CHUNK_ROWS) -> None:
         self._file = tempfile.TemporaryFile(dir=spool_dir, prefix="plant-log-")  # noqa: SIM115 - closed in close()
@@ -62,12 +62,15 @@ class StepLog:
             self._mirrored = self._n_buf
             self._mirror_t = float(self._buf[self._n_buf - 1, 0])
 
-    def append(self, t: float, xi: np.ndarray, u: np.ndarray, rtt: float) -> None:
+    def append(self, t: float, xi: np.ndarray, u: np.ndarray, rtt: float, late: float = float("nan")) -> None:
+        """One step: ``rtt`` s from the state's send to its answer (NaN: none by the next tick),
+        ``late`` s the state left after its tick (real time; NaN in lockstep: no tick)."""
         row = self._buf[self._n_buf]
         row[0] = t
         row[1:13] = xi
         row[13:17] = u
         row[17] = rtt
+        row[18] = late
         self._n_buf += 1
         self.rows += 1
         if self._mirror is not None and t - self._mirror_t >= MIRROR_S - 1e-9:
@@ -102,7 +105,7 @@ class StepLog:
         return out[:, 0] if b - a == 1 else out
 
     def write_npz(self, path: Path | str, **extra: object) -> None:
-        """The whole log as ``path`` (.npz: t, xi, u, rtt and ``extra``), written atomically."""
+        """The whole log as ``path`` (.npz: t, xi, u, rtt, late and ``extra``), written atomically."""
         path = Path(path)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:

@@ -193,6 +193,7 @@ def test_plant_heartbeat_states_launcher_and_resend(tmp_path):
     assert plant.returncode == 0, plant.stderr.read()
     log = np.load(tmp_path / "p.npz")
     assert log["xi"].shape == (3, 12) and np.array_equal(log["xi"][0], log["launch_state"])
+    assert np.isnan(log["late"]).all() and log["late"].shape == (3,)  # lockstep: no tick to be late for
 
 
 @pytest.mark.parametrize("seed", [None, 3])
@@ -264,3 +265,5 @@ def test_realtime_release_on_a_late_answer_is_a_flight_step_on_a_held_input(tmp_
     assert s["release_usec"] == 0 and s["steps"] == 4 == len(rtt)
     assert np.isnan(rtt[0])  # the release step: flown on the late answer
     assert s["missed_in_flight"] == int(np.isnan(rtt).sum()) <= s["missed"], s
+    late = np.load(tmp_path / "p.npz")["late"]  # each state left at or after its tick (a 16 ms tick)
+    assert late.shape == rtt.shape and np.all(late >= 0.0) and np.all(late < 0.016 * 8), late

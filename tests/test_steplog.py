@@ -12,7 +12,8 @@ from tailsitter_sitl.steplog import StepLog
 
 def _rows(n: int, seed: int = 0):
     rng = np.random.default_rng(seed)
-    return [(k * 0.004, rng.normal(size=12), rng.normal(size=4), float(rng.random())) for k in range(n)]
+    return [(k * 0.004, rng.normal(size=12), rng.normal(size=4), float(rng.random()), float(rng.random()))
+            for k in range(n)]
 
 
 def test_the_npz_is_the_one_np_savez_wrote(tmp_path):
@@ -24,7 +25,7 @@ def test_the_npz_is_the_one_np_savez_wrote(tmp_path):
     log.write_npz(tmp_path / "plant.npz", launch_state=np.arange(12.0), summary=summary)
     np.savez(tmp_path / "old.npz", t=np.array([r[0] for r in rows]), xi=np.array([r[1] for r in rows]),
              u=np.array([r[2] for r in rows]), rtt=np.array([r[3] for r in rows]),
-             launch_state=np.arange(12.0), summary=summary)
+             late=np.array([r[4] for r in rows]), launch_state=np.arange(12.0), summary=summary)
     new, old = np.load(tmp_path / "plant.npz"), np.load(tmp_path / "old.npz")
     assert new.files == old.files
     for k in old.files:

@@ -82,9 +82,19 @@ def _runs(rtt: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
-def _hold_runs(t: np.ndarray, rtt: np.ndarray, at_least: int = 2) -> list[tuple[float, int]]:
-    """(flight time of its first step, length) of each run of at least ``at_least`` held inputs."""
-    return [(round(float(t[k]), 3), n) for k, n in _runs(rtt) if n >= at_least]
+def _hold_runs(t: np.ndarray, rtt: np.ndarray, at_least: int = 2,
+               late: np.ndarray | None = None) -> list[tuple]:
+    """(flight time of its first step, length) of each run of at least ``at_least`` held inputs; with
+    the plant's ``late`` column, also the latest its states of those steps left after their tick
+    (ms): a plant that got no CPU itself (the machine's stall, not the controller's)."""
+    out: list[tuple] = []
+    for k, n in _runs(rtt):
+        if n >= at_least:
+            row: tuple = (round(float(t[k]), 3), n)
+            if late is not None:
+                row += (round(float(np.nanmax(late[k:k + n], initial=0.0)) * 1e3, 1),)
+            out.append(row)
+    return out
 
 
 def _longest_hold(rtt: np.ndarray) -> int:
@@ -182,6 +192,7 @@ def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):
           f"{int(np.isnan(rtt).sum())} held, longest {_longest_hold(rtt)}; rtt median "
           f"{np.nanmedian(rtt) * 1e6:.0f} us, p99 {np.nanpercentile(rtt, 99) * 1e6:.0f} us; "
           f"superseded states {stats['hil'].get('superseded')}; runs of 2+ held in the window at t = "
-          f"{_hold_runs(log['t'][k_count:], window)[:5]} s; "
+          f"{_hold_runs(log['t'][k_count:], window)[:5]} s; (t, n, plant's latest send in ms) "
+          f"{_hold_runs(log['t'][k_count:], window, late=log['late'][k_count:])[:5]}; "
           f"check retries {stats['mission']['check_retries']}")
     assert _longest_hold(window) <= 1  # no gap longer than two control periods

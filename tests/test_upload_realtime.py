@@ -21,8 +21,8 @@ flight (docs/performance.md, "Off the answer's path"): 18 of 21 runs alone passe
 failures probed, the plant sent no state for 10 ms as the check's result came back, and the tick
 that accepted the result took 7.4 ms of the loop. With the result loaded in less of the loop (its
 items not sent back, its large arrays loaded in place, the acceptance a tick after the load:
-docs/performance.md, "A check's result in less of the loop"): 41 of 44 runs alone with a verdict
-passed; the three failures all came in runs whose check took 8-11 s (0 of 33 failed where it took
+docs/performance.md, "A check's result in less of the loop"): 51 of 54 runs alone with a verdict
+passed; the three failures all came in runs whose check took 8-11 s (0 of 43 failed where it took
 under 2.1 s).
 """
 
@@ -109,7 +109,7 @@ def _longest_hold(rtt: np.ndarray) -> int:
     "flight), and the suite on d3f6b8c passed it; on 2026-12-18 (fourth session) 18 of 21 runs alone "
     "passed after the arming and mirror fixes (the plant starved 10 ms, or the acceptance's 7.4 ms "
     "tick, in the failures probed); on 2026-12-18 (fifth session), the result loaded in less of the "
-    "loop, 41 of 44 with a verdict passed, the 3 failures in runs whose check took 8-11 s: not yet "
+    "loop, 51 of 54 with a verdict passed, the 3 failures in runs whose check took 8-11 s: not yet "
     "shown that an upload never does (docs/performance.md, \"The release step\", \"Off the answer's "
     "path\", \"A check's result in less of the loop\")"))
 def test_thousand_item_upload_in_flight_keeps_the_input_stream(tmp_path):

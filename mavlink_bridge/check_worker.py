@@ -23,7 +23,7 @@ read-only, no copy; copying a 1,000-item spline's 2.4 MB table took 1.6-2.1 ms o
 each its own pickle, loaded one by one with C ``pickle.loads`` (``PieceLoader``). A result does not
 carry the check's items back: the loop has them (``shared``: references by index, a run of them as
 one; loading 1,000 items was 1.7 ms). Measured on a 1,000-item in-flight result (/tmp probe, quiet
-machine): 2.3 ms to load in all, the largest piece 0.27-0.32 ms (it was 6.1 ms and 0.5 ms; the
+machine): 2.3 ms to load in all, the largest piece 0.27-0.32 ms (before: about 6.1 ms and 0.48 ms; the
 progress targets' numpy points were 3.1 ms of it: ``missions/progress.Target``). A sender thread
 pickles and sends each check, yielding the GIL after every piece (``yield_gil``); the loop's
 ``submit`` only queues it. A reader thread reads each result's pieces (waiting on the pipe without

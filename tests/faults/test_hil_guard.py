@@ -276,5 +276,8 @@ def test_a_stray_with_the_plant_ids_cannot_take_the_hil_port_before_the_plant(tm
     s = json.loads(r.stdout)
     assert s["status"] == "ok" and s["steps"] == 250
     ctrl = json.loads((tmp_path / "controller.json").read_text())
-    assert ctrl["hil_foreign"] > 100  # the stray's datagrams, dropped unparsed
+    # the stray's datagrams reached the pinned port and were dropped unparsed; how many depends on how
+    # long the controller lived beside the stray (one every 4 ms): 96 once in a fresh-clone suite on a
+    # quick machine, so no count is asked beyond that some came
+    assert ctrl["hil_foreign"] > 0
     assert ctrl["hil"]["plant_restarts"] == 0 and answers == []

@@ -50,7 +50,7 @@ class Target:
     radius: float
 
     def __post_init__(self) -> None:
-        if self.point is not None:
+        if self.point is not None and type(self.point) is not tuple:  # (targets_of gives float tuples)
             self.point = tuple(float(v) for v in self.point)
 
     def distance(self, p: tuple[float, ...] | np.ndarray) -> float:

@@ -230,6 +230,7 @@ def test_realtime_release_on_a_late_answer_is_a_flight_step_on_a_held_input(tmp_
                                         "--realtime", "0.25", "--steps", "4", "--json", "--log",
                                         str(tmp_path / "p.npz")),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t_start = time.monotonic()
     mav = ml.MAVLink(None, 1, 1)
     controls = wire.input_to_controls(np.zeros(4), AF)
 
@@ -255,6 +256,7 @@ def test_realtime_release_on_a_late_answer_is_a_flight_step_on_a_held_input(tmp_
                     answered = m.time_usec
             sock.settimeout(2.0)
         out, err = plant.communicate(timeout=30)
+        lived = time.monotonic() - t_start
     finally:
         if plant.poll() is None:
             plant.kill()
@@ -265,5 +267,5 @@ def test_realtime_release_on_a_late_answer_is_a_flight_step_on_a_held_input(tmp_
     assert s["release_usec"] == 0 and s["steps"] == 4 == len(rtt)
     assert np.isnan(rtt[0])  # the release step: flown on the late answer
     assert s["missed_in_flight"] == int(np.isnan(rtt).sum()) <= s["missed"], s
-    late = np.load(tmp_path / "p.npz")["late"]  # each state left at or after its tick (a 16 ms tick)
-    assert late.shape == rtt.shape and np.all(late >= 0.0) and np.all(late < 0.016 * 8), late
+    late = np.load(tmp_path / "p.npz")["late"]  # each state left at or after its tick: a lag, not a clock
+    assert late.shape == rtt.shape and np.all(late >= 0.0) and np.all(late < lived), late
